@@ -1,0 +1,498 @@
+"""Environments whose dynamics drift gradually, with no task boundaries (paper Section 5, Appendices E-F).
+
+Two families, both driven by a drift process indexed by the global environment step t of the whole run:
+
+- DeepMind Control bodies (`cheetah`, `walker`, `quadruped`, `humanoid`, or any suite `domain-task`) whose mass
+  and inertia are scaled by s in [1 - a, 1 + a], a new s every 10 episodes (SPEC section 2);
+- slippery 3D four rooms (`fourrooms`, Miniworld): every step the chosen action is replaced, with a drifting
+  probability p_t, by a uniformly random different action; two tasks with reversed rewards (SPEC section 3).
+
+Drift processes (`make_drift`): `periodic` noisy sine, `nonperiodic` noisy sine with redrawn half-periods,
+`ou` (Ornstein-Uhlenbeck on the normalised value) and `none` (constant nominal value), at severities
+mild / moderate / severe = 25 / 50 / 100 % of the maximum amplitude.
+
+Evaluation under the training conditions: build a second env with `make_env` and call
+`match_drift(eval_env, train_env)` before each evaluation. It freezes the eval env at the training env's
+current drift value (and task) without querying, let alone advancing, the training env's drift clock.
+
+This file imports nothing from the project, so it can be copied next to one algorithm script.
+"""
+
+import math
+import os
+import sys
+import warnings
+
+# Headless rendering defaults, set before dm_control / miniworld (pyglet) are imported. A user's own
+# setting or a real display wins.
+if not (os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")):
+    os.environ.setdefault("MUJOCO_GL", "egl")
+    os.environ.setdefault("PYGLET_HEADLESS", "true")
+    if "pyglet" in sys.modules:  # imported before us: the env variable is read at import, so set the option
+        sys.modules["pyglet"].options["headless"] = os.environ["PYGLET_HEADLESS"].lower() in ("1", "true")
+
+import gymnasium as gym
+import numpy as np
+
+SEVERITIES = {"mild": 0.25, "moderate": 0.5, "severe": 1.0}
+DRIFTS = ("periodic", "nonperiodic", "ou", "none")
+BODIES = {"cheetah": "cheetah-run", "walker": "walker-run", "quadruped": "quadruped-run", "humanoid": "humanoid-walk"}
+FOURROOMS = "fourrooms"
+
+# Drift parameters of each family (SPEC sections 1-3); every one can be overridden through make_env.
+MASS_DRIFT = {
+    "periodic": dict(period=250_000, phase=0.0, noise_std=0.05),
+    "nonperiodic": dict(period=250_000, noise_std=0.05),
+    "ou": dict(theta=1e-5, sigma=1e-3, mu=0.5),  # mu = 0.5 of the range = nominal mass 1.0
+    "none": dict(),
+}
+SLIP_DRIFT = {
+    "periodic": dict(period=2_000_000, phase=-math.pi / 2, noise_std=0.05),  # starts at p = 0
+    "nonperiodic": dict(period=500_000, noise_std=0.05),
+    "ou": dict(theta=1e-5, sigma=1e-3, mu=1 / 3),  # mu = 1/3 of [0, 0.45] = 0.15
+    "none": dict(),
+}
+DRIFT_OVERRIDES = {"period": "period", "phase": "phase", "noise_std": "noise_std",
+                   "ou_theta": "theta", "ou_sigma": "sigma", "ou_mu": "mu"}  # make_env name -> make_drift name
+
+
+def _choice(name, value, valid):
+    if value not in valid:
+        raise ValueError(f"unknown {name} {value!r}; valid: {', '.join(map(str, valid))}")
+
+
+# ----------------------------------------------------------------------------------------------------------
+# Drift processes: value(t) in [low, high], t = global env step, queried with non-decreasing t.
+# ----------------------------------------------------------------------------------------------------------
+class _Noise:
+    """N(0, 1) draws as a pure function of (seed, stream, t): chunks of a seeded generator, one chunk cached,
+    so a value never depends on how often, or how sparsely, the process was queried."""
+
+    CHUNK = 4096
+
+    def __init__(self, seed, stream):
+        self.key, self.chunk, self.table = (int(seed), stream), None, None
+
+    def __call__(self, t):
+        chunk, i = divmod(int(t), self.CHUNK)
+        if chunk != self.chunk:
+            self.chunk, self.table = chunk, np.random.default_rng([*self.key, chunk]).standard_normal(self.CHUNK)
+        return float(self.table[i])
+
+
+class Drift:
+    """Maps a normalised process u(t) in [0, 1] to [low, high]."""
+
+    def __init__(self, low, high, seed):
+        if not (math.isfinite(low) and math.isfinite(high) and low <= high):
+            raise ValueError(f"drift range needs finite low <= high, got [{low}, {high}]")
+        self.low, self.high, self.seed = float(low), float(high), int(seed)
+        self.t = 0  # last queried step
+
+    def value(self, t):
+        if t < self.t:
+            raise ValueError(f"drift queried at t={t} after t={self.t}; query with non-decreasing t")
+        self.t = t
+        return self.low + (self.high - self.low) * self.u(t)
+
+    def u(self, t):
+        raise NotImplementedError
+
+
+class PeriodicDrift(Drift):
+    """u(t) = clip(0.5 (sin(2 pi t / P + phase) + 1) + eps_t, 0, 1), eps_t ~ N(0, noise_std^2)."""
+
+    def __init__(self, low, high, seed, period, phase=0.0, noise_std=0.05):
+        super().__init__(low, high, seed)
+        if period <= 0 or noise_std < 0:
+            raise ValueError(f"periodic drift needs period > 0 and noise_std >= 0, got {period}, {noise_std}")
+        self.period, self.phase, self.noise_std, self.noise = period, phase, noise_std, _Noise(seed, 0)
+
+    def u(self, t):
+        clean = 0.5 * (math.sin(2 * math.pi * t / self.period + self.phase) + 1)
+        return min(1.0, max(0.0, clean + self.noise_std * self.noise(t)))
+
+
+class NonPeriodicDrift(Drift):
+    """A sine whose half-period H = max(1, (P/2)(1 + 0.8 z)) is redrawn at every half-cycle; the phase advances
+    pi/H per step and the overshoot carries into the next half-cycle. u = clip(0.5 (sin + 1) + eps, 0, 1)."""
+
+    def __init__(self, low, high, seed, period, noise_std=0.05):
+        super().__init__(low, high, seed)
+        if period <= 0 or noise_std < 0:
+            raise ValueError(f"nonperiodic drift needs period > 0 and noise_std >= 0, got {period}, {noise_std}")
+        self.period, self.noise_std, self.noise, self.draw_half = period, noise_std, _Noise(seed, 0), _Noise(seed, 1)
+        # current half-cycle: index i, start step, phase carried in at its start, half-period
+        self.i, self.start, self.carry = 0, 0, 0.0
+        self.half = self._half_period(0)
+        self.half_periods = [self.half]  # every H drawn so far, for tests and plots
+
+    def _half_period(self, i):
+        return max(1.0, 0.5 * self.period * (1 + 0.8 * self.draw_half(i)))
+
+    def _steps_in_half(self):
+        # smallest j >= 1 with carry + j * pi / H >= pi, computed by the same formula whatever the query pattern
+        dphi = math.pi / self.half
+        j = max(1, math.ceil((math.pi - self.carry) / dphi))
+        while j > 1 and self.carry + (j - 1) * dphi >= math.pi:
+            j -= 1
+        while self.carry + j * dphi < math.pi:
+            j += 1
+        return j
+
+    def u(self, t):
+        while t >= self.start + (j := self._steps_in_half()):  # advance whole half-cycles, O(1) each
+            self.carry = self.carry + j * math.pi / self.half - math.pi
+            self.i, self.start = self.i + 1, self.start + j
+            self.half = self._half_period(self.i)
+            self.half_periods.append(self.half)
+        phase = self.carry + (t - self.start) * math.pi / self.half
+        clean = 0.5 * ((-1) ** self.i * math.sin(phase) + 1)  # sin(i pi + phase)
+        return min(1.0, max(0.0, clean + self.noise_std * self.noise(t)))
+
+
+class OUDrift(Drift):
+    """Ornstein-Uhlenbeck on the normalised value, one tick per env step:
+    u <- clip(u + theta (mu - u) + sigma z, 0, 1), z ~ N(0, 1), u_0 = mu."""
+
+    def __init__(self, low, high, seed, theta=1e-5, sigma=1e-3, mu=0.5):
+        super().__init__(low, high, seed)
+        if not (0 < theta <= 1 and sigma >= 0 and 0 <= mu <= 1):
+            raise ValueError(f"ou drift needs 0 < theta <= 1, sigma >= 0, 0 <= mu <= 1; got {theta}, {sigma}, {mu}")
+        self.theta, self.sigma, self.mu, self.noise = theta, sigma, mu, _Noise(seed, 0)
+        self.state, self.state_t = mu, 0
+
+    def u(self, t):
+        x, theta, sigma, mu, noise = self.state, self.theta, self.sigma, self.mu, self.noise
+        for s in range(self.state_t, t):  # step by step from the last query: same path for any query pattern
+            x = min(1.0, max(0.0, x + theta * (mu - x) + sigma * noise(s)))
+        self.state, self.state_t = x, t
+        return x
+
+
+class ConstantDrift(Drift):
+    """`none`: a stationary control run at the nominal value."""
+
+    def __init__(self, low, high, seed, value=None):
+        super().__init__(low, high, seed)
+        self.constant = 0.5 * (low + high) if value is None else float(value)
+        if not low <= self.constant <= high:
+            raise ValueError(f"constant drift value {self.constant} outside [{low}, {high}]")
+
+    def value(self, t):
+        return self.constant
+
+
+_DRIFT_CLASSES = {"periodic": PeriodicDrift, "nonperiodic": NonPeriodicDrift, "ou": OUDrift, "none": ConstantDrift}
+
+
+def make_drift(kind, low, high, seed, **params):
+    """A drift process over [low, high]: `periodic` (period, phase, noise_std), `nonperiodic` (period, noise_std),
+    `ou` (theta, sigma, mu: all on the normalised [0, 1] value) or `none` (value, default the midpoint)."""
+    _choice("drift", kind, DRIFTS)
+    return _DRIFT_CLASSES[kind](low, high, seed, **params)
+
+
+def _drift_params(defaults, kind, overrides):
+    """The family's defaults for this kind, updated by the make_env overrides this kind uses."""
+    params = dict(defaults[kind])
+    for name, key in DRIFT_OVERRIDES.items():
+        if name in overrides and key in params:
+            params[key] = overrides[name]
+    return params
+
+
+# ----------------------------------------------------------------------------------------------------------
+# DeepMind Control bodies with drifting mass (SPEC section 2)
+# ----------------------------------------------------------------------------------------------------------
+_PhysicsError = None  # dm_control's, bound on first use (importing dm_control is slow)
+
+
+class DriftingBody(gym.Env):
+    """A dm_control suite task as a gymnasium env (flat float32 observations, actions in [-1, 1], 1000-step
+    episodes ending in truncation) whose *nominal* body masses and inertias (every body but the world) are
+    scaled by s = drift.value(global step), refreshed at every `episodes_per_change`-th reset.
+
+    `reset(seed=s)` re-seeds the task's initial states and restarts the drift clock with seed s; a plain
+    `reset()` keeps the clock running across episodes. A dm_control PhysicsError ends the episode as
+    truncated (reward 0, the last valid observation as next observation), with a warning and
+    `physics_errors += 1`, instead of killing the run. The physics is `env.unwrapped.physics`.
+
+    We talk to dm_control directly rather than through shimmy's adapter: its per-step observation copies
+    cost 10-20 % of a cheetah step (benchmarks/env_overhead.py), more than the whole budget for a wrapper."""
+
+    metadata = {"render_modes": []}
+
+    def __init__(self, domain, task, drift_kind, low, high, seed=0, drift_params=None, episodes_per_change=10):
+        global _PhysicsError
+        from dm_control import suite
+        from dm_control.rl.control import PhysicsError as _PhysicsError
+
+        if episodes_per_change < 1:
+            raise ValueError(f"episodes_per_change must be >= 1, got {episodes_per_change}")
+        self.dm_env = suite.load(domain, task, task_kwargs={"random": seed})
+        self.drift_kind, self.low, self.high = drift_kind, low, high
+        self.drift_params, self.episodes_per_change = dict(drift_params or {}), episodes_per_change
+        model = self.physics.model
+        self.nominal_mass, self.nominal_inertia = model.body_mass.copy(), model.body_inertia.copy()
+        specs = self.dm_env.observation_spec().values()
+        self._all_1d = all(len(spec.shape) == 1 for spec in specs)  # then one concatenate flattens it all
+        self.observation_space = gym.spaces.Box(-np.inf, np.inf, (sum(int(np.prod(s.shape)) for s in specs),),
+                                                np.float32)
+        self.action_space = gym.spaces.Box(-1.0, 1.0, self.dm_env.action_spec().shape, np.float32)
+        self.physics_errors, self.held, self.scale = 0, None, None
+        self._restart_clock(seed)
+
+    @property
+    def physics(self):
+        return self.dm_env.physics
+
+    def _restart_clock(self, seed):
+        self.drift = make_drift(self.drift_kind, self.low, self.high, seed, **self.drift_params)
+        self.global_step, self.episode = 0, 0
+
+    def set_scale(self, scale):
+        """Scale mass and inertia from their nominal values (so a scale never compounds), then refresh the
+        derived constants (subtree masses, inverse weights, ...) with mj_setConst."""
+        import mujoco
+
+        model = self.physics.model
+        model.body_mass[1:] = self.nominal_mass[1:] * scale  # body 0 is the world
+        model.body_inertia[1:] = self.nominal_inertia[1:] * scale
+        mujoco.mj_setConst(model.ptr, self.physics.data.ptr)
+        self.scale = float(scale)
+
+    def _flat(self, observation):
+        parts = tuple(observation.values()) if self._all_1d else [np.ravel(v) for v in observation.values()]
+        return np.concatenate(parts, dtype=np.float32)
+
+    def reset(self, *, seed=None, options=None):
+        super().reset(seed=seed)
+        if seed is not None:
+            self._restart_clock(seed)
+            self.dm_env.task._random = np.random.RandomState(seed)  # the task draws initial states from it
+        if self.held is not None:
+            scale = self.held
+        elif self.episode % self.episodes_per_change == 0:
+            scale = self.drift.value(self.global_step)  # a new block of episodes starts here
+        else:
+            scale = self.scale
+        if scale != self.scale:
+            self.set_scale(scale)
+        self.episode += 1
+        self.last_obs = self._flat(self.dm_env.reset().observation)
+        return self.last_obs, {"drift": self.scale}
+
+    def step(self, action):
+        self.global_step += self.held is None  # an evaluation env (held) has no drift clock
+        try:
+            timestep = self.dm_env.step(action)
+        except _PhysicsError as error:
+            self.physics_errors += 1
+            warnings.warn(f"PhysicsError at mass scale {self.scale:.3f}, episode truncated: {error}")
+            return self.last_obs, 0.0, False, True, {"drift": self.scale, "physics_error": True}
+        self.last_obs = self._flat(timestep.observation)
+        last = timestep.last()
+        terminated = last and timestep.discount == 0  # suite tasks end by time limit: discount 1, truncation
+        return self.last_obs, float(timestep.reward), terminated, last and not terminated, {"drift": self.scale}
+
+    def hold(self, drift, task=None):
+        """Freeze this env at mass scale `drift` (applied at the next reset) and stop its drift clock."""
+        if not self.low - 1e-9 <= drift <= self.high + 1e-9:
+            raise ValueError(f"mass scale {drift} outside this env's range [{self.low}, {self.high}]")
+        self.held = float(drift)
+
+    def release(self):
+        """Undo `hold`: the drift clock runs again from where it stopped."""
+        self.held = None
+
+    def drift_state(self):
+        """The current drift value: the mass scale of the running block of episodes."""
+        return {"drift": self.scale if self.held is None else self.held}
+
+    def close(self):
+        self.dm_env.close()
+
+
+def _make_mass_env(env_id, drift, severity, seed, a_max=0.8, episodes_per_change=10, **drift_overrides):
+    domain, task = BODIES.get(env_id, env_id).split("-", 1)
+    if not 0 <= a_max < 1:
+        raise ValueError(f"a_max must be in [0, 1): a mass scale 1 - a_max <= 0 is not a body, got {a_max}")
+    a = SEVERITIES[severity] * a_max
+    params = _drift_params(MASS_DRIFT, drift, drift_overrides)
+    if drift == "none":
+        params["value"] = 1.0
+    return DriftingBody(domain, task, drift, 1 - a, 1 + a, seed, params, episodes_per_change)
+
+
+# ----------------------------------------------------------------------------------------------------------
+# Slippery 3D four rooms (SPEC section 3)
+# ----------------------------------------------------------------------------------------------------------
+def _fourrooms_class():
+    """Defined on first use so that importing envs.py does not open an OpenGL context."""
+    from miniworld.entity import Box
+    from miniworld.miniworld import MiniWorldEnv
+    from miniworld.params import DEFAULT_PARAMS
+
+    class SlipperyFourRooms(MiniWorldEnv):
+        """Four 6x6 rooms, a green and a yellow box; task 1 rewards green +1 / yellow -1, task 2 the reverse.
+        Reaching a box terminates; 4000 steps truncate. Every step, with probability p_t = drift.value(t), the
+        executed action is a uniformly random *different* one (`info["executed_action"]`); the agent keeps
+        the action it chose. The env owns the task schedule: `tasks[k]` runs for global steps
+        [k * steps_per_task, (k + 1) * steps_per_task); the episode running at a switch is truncated there,
+        so a reward never flips inside an episode. `info["task"]` is the task of the running episode."""
+
+        ACTION_NAMES = ("turn_left", "turn_right", "move_forward", "move_back")
+
+        def __init__(self, drift_kind="periodic", low=0.0, high=0.45, seed=0, drift_params=None,
+                     tasks=(1, 2, 1, 2), steps_per_task=5_000_000, max_episode_steps=4000, obs_size=84):
+            if not 0 <= low <= high <= 1:
+                raise ValueError(f"slip probabilities must lie in [0, 1], got [{low}, {high}]")
+            if not tasks or any(task not in (1, 2) for task in tasks):
+                raise ValueError(f"tasks must be a non-empty sequence of 1 and 2, got {tasks}")
+            if steps_per_task < 1 or max_episode_steps < 1 or obs_size < 8:
+                raise ValueError("steps_per_task and max_episode_steps must be >= 1 and obs_size >= 8")
+            self.drift_kind, self.low, self.high, self.drift_params = drift_kind, low, high, dict(drift_params or {})
+            self.tasks, self.steps_per_task = tuple(tasks), int(steps_per_task)
+            self.held, self.held_task = None, None
+            self._restart_clock(seed)
+            self.task, self.slip_p = self.tasks[0], 0.0
+            params = DEFAULT_PARAMS.no_random()
+            params.set("forward_step", 0.27)
+            params.set("turn_step", 90)
+            MiniWorldEnv.__init__(self, max_episode_steps=max_episode_steps, obs_width=obs_size,
+                                  obs_height=obs_size, params=params, domain_rand=False)
+            self.action_space = gym.spaces.Discrete(len(self.ACTION_NAMES))
+            self.reset(seed=seed)  # MiniWorldEnv.__init__ reset with an unseeded generator: seed it
+
+        def _restart_clock(self, seed):
+            self.drift = make_drift(self.drift_kind, self.low, self.high, seed, **self.drift_params)
+            self.slip_rng = np.random.default_rng([int(seed), 7])
+            self.global_step = 0
+
+        def scheduled_task(self):
+            """The task of the schedule at the current global step (the last one after the schedule ends)."""
+            return self.tasks[min(self.global_step // self.steps_per_task, len(self.tasks) - 1)]
+
+        def _gen_world(self):
+            rooms = [self.add_rect_room(min_x=x0, max_x=x0 + 6, min_z=z0, max_z=z0 + 6)
+                     for x0, z0 in ((-7, 1), (1, 1), (1, -7), (-7, -7))]
+            for a, b, door in ((0, 1, dict(min_z=3, max_z=5)), (1, 2, dict(min_x=3, max_x=5)),
+                               (2, 3, dict(min_z=-5, max_z=-3)), (3, 0, dict(min_x=-5, max_x=-3))):
+                self.connect_rooms(rooms[a], rooms[b], max_y=2.2, **door)  # 2-unit doorways
+            self.green = self.place_entity(Box(color="green"), pos=np.array([1.5, 0.0, 1.5]), dir=0.0)
+            self.yellow = self.place_entity(Box(color="yellow"), pos=np.array([-1.5, 0.0, -1.5]), dir=0.0)
+            self.place_agent(dir=self.np_random.integers(4) * math.pi / 2)  # heading in {0, 90, 180, 270}
+
+        def reset(self, *, seed=None, options=None):
+            if seed is not None:
+                self._restart_clock(seed)
+            self.task = self.held_task if self.held_task is not None else self.scheduled_task()
+            obs, info = super().reset(seed=seed, options=options)
+            return obs, {**info, "drift": self.slip_p, "task": self.task}
+
+        def step(self, action):
+            action = int(action)
+            if not 0 <= action < len(self.ACTION_NAMES):
+                raise ValueError(f"action {action} outside Discrete({len(self.ACTION_NAMES)})")
+            self.slip_p = self.held if self.held is not None else self.drift.value(self.global_step)
+            slip, other = self.slip_rng.random(), int(self.slip_rng.integers(len(self.ACTION_NAMES) - 1))
+            executed = (other + (other >= action)) if slip < self.slip_p else action  # a different action
+            obs, reward, terminated, truncated, info = super().step(executed)
+            if self.near(self.green) or self.near(self.yellow):
+                reward, terminated = (1.0 if self.near(self.green) == (self.task == 1) else -1.0), True
+            if self.held is None:
+                self.global_step += 1
+                if self.global_step % self.steps_per_task == 0 and self.scheduled_task() != self.task:
+                    truncated = True  # the task switches here: end the episode rather than flip its reward
+            info = {**info, "drift": self.slip_p, "task": self.task, "executed_action": executed}
+            return obs, float(reward), terminated, truncated, info
+
+        def hold(self, drift, task=None):
+            """Freeze this env at slip probability `drift` (and `task`, from the next reset), its clock stopped."""
+            if not 0 <= drift <= 1:
+                raise ValueError(f"slip probability must be in [0, 1], got {drift}")
+            self.held, self.held_task = float(drift), task
+
+        def release(self):
+            """Undo `hold`: the drift clock and the task schedule run again from where they stopped."""
+            self.held, self.held_task = None, None
+
+        def drift_state(self):
+            """The slip probability of the next step and the task of the schedule now (values never depend on
+            how often the drift is queried, so reading it here changes nothing for training)."""
+            if self.held is not None:
+                return {"drift": self.held, "task": self.task}
+            return {"drift": self.drift.value(self.global_step), "task": self.scheduled_task()}
+
+    return SlipperyFourRooms
+
+
+_FOURROOMS_CLASS = None
+
+
+def _make_fourrooms(drift, severity, seed, max_slip=0.45, task=None, tasks=(1, 2, 1, 2), steps_per_task=5_000_000,
+                    max_episode_steps=4000, obs_size=84, **drift_overrides):
+    global _FOURROOMS_CLASS
+    if not 0 <= max_slip <= 1:
+        raise ValueError(f"max_slip is a probability and must be in [0, 1], got {max_slip}")
+    if task is not None:
+        _choice("task", task, (1, 2))
+        tasks = (task,)
+    params = _drift_params(SLIP_DRIFT, drift, drift_overrides)
+    if drift == "none":
+        params["value"] = 0.0
+    _FOURROOMS_CLASS = _FOURROOMS_CLASS or _fourrooms_class()
+    return _FOURROOMS_CLASS(drift, 0.0, max_slip * SEVERITIES[severity], seed, params, tuple(tasks),
+                            steps_per_task, max_episode_steps, obs_size)
+
+
+# ----------------------------------------------------------------------------------------------------------
+# Public entry points
+# ----------------------------------------------------------------------------------------------------------
+MASS_OVERRIDES = ("a_max", "episodes_per_change", *DRIFT_OVERRIDES)
+FOURROOMS_OVERRIDES = ("max_slip", "task", "tasks", "steps_per_task", "max_episode_steps", "obs_size", *DRIFT_OVERRIDES)
+
+
+def env_ids():
+    """The short names, `fourrooms`, then every dm_control suite `domain-task`."""
+    from dm_control import suite
+
+    return [*BODIES, FOURROOMS, *(f"{domain}-{task}" for domain, task in suite.ALL_TASKS)]
+
+
+def check_env_id(env_id):
+    """Raise ValueError (listing the valid ids) unless make_env knows env_id."""
+    if env_id in BODIES or env_id == FOURROOMS:
+        return
+    if isinstance(env_id, str) and "-" in env_id:
+        from dm_control import suite
+
+        if tuple(env_id.split("-", 1)) in suite.ALL_TASKS:
+            return
+    raise ValueError(f"unknown env id {env_id!r}; valid: {', '.join(env_ids())}")
+
+
+def make_env(env_id, drift="periodic", severity="severe", seed=0, **overrides):
+    """A drifting env. env_id: `cheetah`, `walker`, `quadruped`, `humanoid` (SPEC section 2 tasks), any
+    dm_control `domain-task`, or `fourrooms`. Overrides: drift `period`, `phase`, `noise_std`, `ou_theta`,
+    `ou_sigma`, `ou_mu` (those the drift kind uses); bodies `a_max`, `episodes_per_change`; four rooms
+    `max_slip`, `task` (one fixed task) or `tasks` + `steps_per_task`, `max_episode_steps`, `obs_size`."""
+    check_env_id(env_id)
+    _choice("drift", drift, DRIFTS)
+    _choice("severity", severity, tuple(SEVERITIES))
+    valid = FOURROOMS_OVERRIDES if env_id == FOURROOMS else MASS_OVERRIDES
+    unknown = sorted(set(overrides) - set(valid))
+    if unknown:
+        raise ValueError(f"unknown override(s) {unknown} for {env_id!r}; valid: {', '.join(valid)}")
+    if env_id == FOURROOMS:
+        return _make_fourrooms(drift, severity, seed, **overrides)
+    return _make_mass_env(env_id, drift, severity, seed, **overrides)
+
+
+def match_drift(eval_env, train_env):
+    """Freeze eval_env at train_env's current drift value (and task) for an evaluation. Reads the training
+    env's state without advancing its drift clock; call it before each evaluation."""
+    state = train_env.get_wrapper_attr("drift_state")()
+    eval_env.get_wrapper_attr("hold")(**state)
+    return state
