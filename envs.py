@@ -153,14 +153,16 @@ class NonPeriodicDrift(Drift):
 
 class OUDrift(Drift):
     """Ornstein-Uhlenbeck on the normalised value, one tick per env step:
-    u <- clip(u + theta (mu - u) + sigma z, 0, 1), z ~ N(0, 1), u_0 = mu."""
+    u <- clip(u + theta (mu - u) + sigma z, 0, 1), z ~ N(0, 1), u_0 = mu (or u0)."""
 
-    def __init__(self, low, high, seed, theta=1e-5, sigma=1e-3, mu=0.5):
+    def __init__(self, low, high, seed, theta=1e-5, sigma=1e-3, mu=0.5, u0=None):
         super().__init__(low, high, seed)
-        if not (0 < theta <= 1 and sigma >= 0 and 0 <= mu <= 1):
-            raise ValueError(f"ou drift needs 0 < theta <= 1, sigma >= 0, 0 <= mu <= 1; got {theta}, {sigma}, {mu}")
+        u0 = mu if u0 is None else u0
+        if not (0 < theta <= 1 and sigma >= 0 and 0 <= mu <= 1 and 0 <= u0 <= 1):
+            raise ValueError(f"ou drift needs 0 < theta <= 1, sigma >= 0, mu and u0 in [0, 1]; "
+                             f"got {theta}, {sigma}, {mu}, {u0}")
         self.theta, self.sigma, self.mu, self.noise = theta, sigma, mu, _Noise(seed, 0)
-        self.state, self.state_t = mu, 0
+        self.state, self.state_t = u0, 0
 
     def u(self, t):
         x, theta, sigma, mu, noise = self.state, self.theta, self.sigma, self.mu, self.noise
@@ -188,7 +190,7 @@ _DRIFT_CLASSES = {"periodic": PeriodicDrift, "nonperiodic": NonPeriodicDrift, "o
 
 def make_drift(kind, low, high, seed, **params):
     """A drift process over [low, high]: `periodic` (period, phase, noise_std), `nonperiodic` (period, noise_std),
-    `ou` (theta, sigma, mu: all on the normalised [0, 1] value) or `none` (value, default the midpoint)."""
+    `ou` (theta, sigma, mu, u0: all on the normalised [0, 1] value) or `none` (value, default the midpoint)."""
     _choice("drift", kind, DRIFTS)
     return _DRIFT_CLASSES[kind](low, high, seed, **params)
 
@@ -230,6 +232,7 @@ class DriftingBody(gym.Env):
 
         if episodes_per_change < 1:
             raise ValueError(f"episodes_per_change must be >= 1, got {episodes_per_change}")
+        self.domain, self.task = domain, task
         self.dm_env = suite.load(domain, task, task_kwargs={"random": seed})
         self.drift_kind, self.low, self.high = drift_kind, low, high
         self.drift_params, self.episodes_per_change = dict(drift_params or {}), episodes_per_change
