@@ -56,6 +56,25 @@ DRIFT_OVERRIDES = {"period": "period", "phase": "phase", "noise_std": "noise_std
                    "ou_theta": "theta", "ou_sigma": "sigma", "ou_mu": "mu"}  # make_env name -> make_drift name
 
 
+GL_HINT = ("{what} could not load its OpenGL library ({error!r}). Headless rendering uses EGL (MUJOCO_GL={gl}, "
+           "PYGLET_HEADLESS={pyglet}); on Debian/Ubuntu install it with `apt-get install libegl1 libgl1-mesa-dri`, "
+           "or set MUJOCO_GL / PYGLET_HEADLESS yourself to a backend this machine has.")
+
+
+def _gl_error(what, error):
+    return RuntimeError(GL_HINT.format(what=what, error=error, gl=os.environ.get("MUJOCO_GL"),
+                                       pyglet=os.environ.get("PYGLET_HEADLESS")))
+
+
+def _suite():
+    """dm_control's suite; a missing EGL library becomes an error that says what to install."""
+    try:
+        from dm_control import suite
+    except (ImportError, AttributeError, RuntimeError) as error:  # PyOpenGL fails with AttributeError
+        raise _gl_error("dm_control", error) from error
+    return suite
+
+
 def _choice(name, value, valid):
     if value not in valid:
         raise ValueError(f"unknown {name} {value!r}; valid: {', '.join(map(str, valid))}")
@@ -227,7 +246,7 @@ class DriftingBody(gym.Env):
 
     def __init__(self, domain, task, drift_kind, low, high, seed=0, drift_params=None, episodes_per_change=10):
         global _PhysicsError
-        from dm_control import suite
+        suite = _suite()
         from dm_control.rl.control import PhysicsError as _PhysicsError
 
         if episodes_per_change < 1:
@@ -297,7 +316,7 @@ class DriftingBody(gym.Env):
         self.last_obs = self._flat(timestep.observation)
         last = timestep.last()
         terminated = last and timestep.discount == 0  # suite tasks end by time limit: discount 1, truncation
-        return self.last_obs, float(timestep.reward), terminated, last and not terminated, {"drift": self.scale}
+        return self.last_obs, float(timestep.reward or 0.0), terminated, last and not terminated, {"drift": self.scale}
 
     def hold(self, drift, task=None):
         """Freeze this env at mass scale `drift` (applied at the next reset) and stop its drift clock."""
@@ -333,9 +352,12 @@ def _make_mass_env(env_id, drift, severity, seed, a_max=0.8, episodes_per_change
 # ----------------------------------------------------------------------------------------------------------
 def _fourrooms_class():
     """Defined on first use so that importing envs.py does not open an OpenGL context."""
-    from miniworld.entity import Box
-    from miniworld.miniworld import MiniWorldEnv
-    from miniworld.params import DEFAULT_PARAMS
+    try:
+        from miniworld.entity import Box
+        from miniworld.miniworld import MiniWorldEnv
+        from miniworld.params import DEFAULT_PARAMS
+    except ImportError as error:  # pyglet: 'Library "EGL" not found.'
+        raise _gl_error("miniworld (pyglet)", error) from error
 
     class SlipperyFourRooms(MiniWorldEnv):
         """Four 6x6 rooms, a green and a yellow box; task 1 rewards green +1 / yellow -1, task 2 the reverse.
@@ -459,20 +481,15 @@ FOURROOMS_OVERRIDES = ("max_slip", "task", "tasks", "steps_per_task", "max_episo
 
 def env_ids():
     """The short names, `fourrooms`, then every dm_control suite `domain-task`."""
-    from dm_control import suite
-
-    return [*BODIES, FOURROOMS, *(f"{domain}-{task}" for domain, task in suite.ALL_TASKS)]
+    return [*BODIES, FOURROOMS, *(f"{domain}-{task}" for domain, task in _suite().ALL_TASKS)]
 
 
 def check_env_id(env_id):
     """Raise ValueError (listing the valid ids) unless make_env knows env_id."""
     if env_id in BODIES or env_id == FOURROOMS:
         return
-    if isinstance(env_id, str) and "-" in env_id:
-        from dm_control import suite
-
-        if tuple(env_id.split("-", 1)) in suite.ALL_TASKS:
-            return
+    if isinstance(env_id, str) and "-" in env_id and tuple(env_id.split("-", 1)) in _suite().ALL_TASKS:
+        return
     raise ValueError(f"unknown env id {env_id!r}; valid: {', '.join(env_ids())}")
 
 
