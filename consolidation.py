@@ -1,6 +1,6 @@
 """Synaptic consolidation (Benna & Fusi 2016) as a chain of K parameter copies.
 
-Paper Section 4, "Learning Successor Features with Synaptic Consolidation", Eqs. 11-13 (the Euler form of
+Paper Section 4, "Learning Successor Features with Synaptic Consolidation", Eqs. 12-14 (the Euler form of
 Eqs. 8-10), parameters from the paper's hyper-parameter table and Appendix B (SPEC section 5):
   C_k = C_1 2^(k-1),  g_{k,k+1} = g_12 2^-(k-1)  (g_{K,K+1} leaks into u_{K+1} = 0),  eta_k = lr * dt / C_k, dt = 1.
 
@@ -44,8 +44,8 @@ class Consolidation:
         idx = torch.arange(K)
         L[idx[1:], idx[:-1]] = eta[1:] * self.g[:-1]  # from u_{k-1}: eta_k g_{k-1,k}
         L[idx[:-1], idx[1:]] = eta[:-1] * self.g[:-1]  # from u_{k+1}: eta_k g_{k,k+1}
-        L[idx, idx] = -(eta * self.g)  # outflow to u_{k+1}; for k = K this is the leak (Eq. 13)
-        L[idx[1:], idx[1:]] -= L[idx[1:], idx[:-1]]  # outflow to u_{k-1} (no such term for k = 1, Eq. 11)
+        L[idx, idx] = -(eta * self.g)  # outflow to u_{k+1}; for k = K this is the leak (Eq. 14)
+        L[idx[1:], idx[1:]] -= L[idx[1:], idx[:-1]]  # outflow to u_{k-1} (no such term for k = 1, Eq. 12)
         self.L = L.to(dtype=dtype, device=device)
         self.matrix = torch.eye(K, dtype=dtype, device=device) + self.L  # I + L, for readers and tests
         self._diag, self._lower, self._upper = (torch.diagonal(self.L, d).clone()[:, None] for d in (0, -1, 1))
@@ -61,15 +61,15 @@ class Consolidation:
 
     @torch.no_grad()
     def step(self):
-        """One Euler step of Eqs. 11-13 on [u_1^{t+1/2}; u_2^t; ...; u_K^t]; u_1^{t+1} lands in the live params."""
+        """One Euler step of Eqs. 12-14 on [u_1^{t+1/2}; u_2^t; ...; u_K^t]; u_1^{t+1} lands in the live params."""
         if any(p.data_ptr() != ptr for p, ptr in zip(self.params, self._ptrs)):
             raise RuntimeError("a parameter no longer views Consolidation.u (was .data re-pointed, e.g. by "
                                "net.to(device)?); build Consolidation after the net is on its final device")
         # L U, every entry from the old U (Jacobi); the small flows are kept on their own scale, not u's:
         torch.mul(self.u, self._diag, out=self._out)  # -(eta_k g_{k-1,k} + eta_k g_{k,k+1}) u_k
-        self._out[1:].addcmul_(self.u[:-1], self._lower)  # + eta_k g_{k-1,k} u_{k-1}  (none for k = 1, Eq. 11)
-        self._out[:-1].addcmul_(self.u[1:], self._upper)  # + eta_k g_{k,k+1} u_{k+1}  (u_{K+1} = 0: leak, Eq. 13)
-        self.u.add_(self._out)  # Eqs. 11-13; in place, so the live param views see u_1^{t+1}
+        self._out[1:].addcmul_(self.u[:-1], self._lower)  # + eta_k g_{k-1,k} u_{k-1}  (none for k = 1, Eq. 12)
+        self._out[:-1].addcmul_(self.u[1:], self._upper)  # + eta_k g_{k,k+1} u_{k+1}  (u_{K+1} = 0: leak, Eq. 14)
+        self.u.add_(self._out)  # Eqs. 12-14; in place, so the live param views see u_1^{t+1}
 
     @torch.no_grad()
     def distances(self):

@@ -7,7 +7,7 @@ schedule and the drift; this script only reads info["task"] and info["drift"].
 
     Q target: y = sum_{j<k} gamma^j r_{t+j+1} + gamma^k Q_target(s_{t+k}, argmax_a Q(s_{t+k}, a)),
     k = min(n, steps to the episode end); no bootstrap when the episode terminated within the k steps.
-After each Adam step on the Q network, one consolidation step (paper Eqs. 11-13, SPEC section 5) moves every
+After each Adam step on the Q network, one consolidation step (paper Eqs. 12-14, SPEC section 5) moves every
 parameter along a chain of K slower hidden copies (Benna & Fusi 2016); acting and targets use u_1 only.
 
 Run (paper scale, 20M steps: needs a GPU and days):

@@ -9,7 +9,7 @@ rewards of task 1). The env owns the schedule and the drift; this script only re
     L_psi = 0.5 (y - psi(s_t, a_t, w)^T w)^2                (trains psi only)
     y = sum_{j<k} gamma^j r_{t+j+1} + gamma^k psi_target(s_{t+k}, a', w)^T w,  a' = argmax_b Q(s_{t+k}, b, w),
     k = min(n, steps to the episode end); no bootstrap when the episode terminated within the k steps.
-After each Adam step on the SF network (encoder + SF head, not w), one consolidation step (paper Eqs. 11-13,
+After each Adam step on the SF network (encoder + SF head, not w), one consolidation step (paper Eqs. 12-14,
 Algorithm 1, SPEC section 5) moves every parameter along a chain of K slower hidden copies; acting uses u_1.
 
 Run (paper scale, 20M steps: needs a GPU and days):

@@ -1,4 +1,4 @@
-"""Tests for consolidation.py (paper Section 4, Eqs. 11-13; SPEC section 5)."""
+"""Tests for consolidation.py (paper Section 4, Eqs. 12-14; SPEC section 5)."""
 import copy
 import io
 import os
@@ -24,12 +24,12 @@ def test_step_matches_hand_computed_euler_step_k3():
     c.u[2] = torch.tensor([4.0, -8.0])  # u_3
     c.step()
     # column 0, (u1, u2, u3) = (1, 0, 4):
-    #   Eq. 11: 1 + 0.5*0.125*(0 - 1)                          = 0.9375
-    #   Eq. 12: 0 + 0.25*(0.125*(1 - 0) + 0.0625*(4 - 0))     = 0.09375
-    #   Eq. 13: 4 + 0.125*(0.0625*(0 - 4) - 0.03125*4)         = 3.953125
+    #   Eq. 12: 1 + 0.5*0.125*(0 - 1)                          = 0.9375
+    #   Eq. 13: 0 + 0.25*(0.125*(1 - 0) + 0.0625*(4 - 0))     = 0.09375
+    #   Eq. 14: 4 + 0.125*(0.0625*(0 - 4) - 0.03125*4)         = 3.953125
     # column 1, (u1, u2, u3) = (0, 2, -8):
-    #   Eq. 11: 0 + 0.0625*2 = 0.125;  Eq. 12: 2 + 0.25*(0.125*(-2) + 0.0625*(-10)) = 1.78125
-    #   Eq. 13: -8 + 0.125*(0.0625*10 + 0.03125*8) = -7.890625
+    #   Eq. 12: 0 + 0.0625*2 = 0.125;  Eq. 13: 2 + 0.25*(0.125*(-2) + 0.0625*(-10)) = 1.78125
+    #   Eq. 14: -8 + 0.125*(0.0625*10 + 0.03125*8) = -7.890625
     expected = torch.tensor([[0.9375, 0.125], [0.09375, 1.78125], [3.953125, -7.890625]])
     assert torch.equal(c.u, expected)
     assert torch.equal(p, expected[0])  # u_1^{t+1} written back into the live param

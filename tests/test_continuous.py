@@ -3,7 +3,6 @@
 Every script runs as a user would run it (`python algorithms/X.py ...`, cwd = repo root, no PYTHONPATH), at tiny
 sizes, once per drift kind; the runs are shared by the checks below through a module-level cache.
 """
-import difflib
 import importlib.util
 import json
 import math
@@ -155,7 +154,7 @@ def test_failed_run_still_writes_summary(script, tmp_path):
 
 
 # ---------------------------------------------------------------------------------------------------------------
-# Pieces: n-step returns, Q = psi . w, what SC consolidates, sibling alignment
+# Pieces: n-step returns, Q = psi . w, what SC consolidates (the sibling diff is in test_siblings.py)
 # ---------------------------------------------------------------------------------------------------------------
 class _Indices:
     """Stands in for the buffer's generator so that sample() returns chosen indices."""
@@ -245,11 +244,3 @@ def test_sc_consolidates_exactly_the_right_params(script, side, tmp_path_factory
         assert set(model) == {"actor", "sf", "w", "consolidation"}
         assert {k.split(".")[0] for k in model["sf"]} == {"feature_task", "heads"}
 
-
-@pytest.mark.parametrize("base", ["td3", "sf"])
-def test_sc_sibling_shows_only_the_method(base):
-    a = (ROOT / "algorithms" / f"{base}.py").read_text().splitlines()
-    b = (ROOT / "algorithms" / f"{base}_sc.py").read_text().splitlines()
-    changed = [line for line in difflib.unified_diff(a, b, lineterm="")
-               if line[:1] in "+-" and not line.startswith(("---", "+++"))]
-    assert len(changed) <= 40, len(changed)
