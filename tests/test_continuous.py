@@ -244,3 +244,19 @@ def test_sc_consolidates_exactly_the_right_params(script, side, tmp_path_factory
         assert set(model) == {"actor", "sf", "w", "consolidation"}
         assert {k.split(".")[0] for k in model["sf"]} == {"feature_task", "heads"}
 
+
+
+def test_script_runs_when_copied_next_to_the_shared_modules(tmp_path):
+    """The design promise: copy one script with envs.py and consolidation.py anywhere and run it there."""
+    import shutil
+
+    for path in (ROOT / "algorithms" / "sf_sc.py", ROOT / "envs.py", ROOT / "consolidation.py"):
+        shutil.copy(path, tmp_path)
+    env = {k: v for k, v in os.environ.items() if k != "PYTHONPATH"}
+    env["OMP_NUM_THREADS"] = "1"
+    args = [*TINY, "--total-timesteps", "1000", "--eval-frequency", "1000"]  # later flags win in tyro
+    proc = subprocess.run([sys.executable, "sf_sc.py", *args], cwd=tmp_path, env=env, capture_output=True,
+                          text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    (run_dir,) = (tmp_path / "runs").iterdir()
+    assert json.loads((run_dir / "summary.json").read_text())["status"] == "ok"
