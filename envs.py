@@ -251,7 +251,7 @@ class DriftingBody(gym.Env):
 
         if episodes_per_change < 1:
             raise ValueError(f"episodes_per_change must be >= 1, got {episodes_per_change}")
-        self.domain, self.task = domain, task
+        self.domain, self.task_name = domain, task
         self.dm_env = suite.load(domain, task, task_kwargs={"random": seed})
         self.drift_kind, self.low, self.high = drift_kind, low, high
         self.drift_params, self.episodes_per_change = dict(drift_params or {}), episodes_per_change

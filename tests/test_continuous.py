@@ -3,10 +3,8 @@
 Every script runs as a user would run it (`python algorithms/X.py ...`, cwd = repo root, no PYTHONPATH), at tiny
 sizes, once per drift kind; the runs are shared by the checks below through a module-level cache.
 """
-import importlib.util
 import json
 import math
-import os
 import subprocess
 import sys
 from pathlib import Path
@@ -14,8 +12,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+from util import ROOT, load_script, user_env
 
-ROOT = Path(__file__).resolve().parent.parent
 SCRIPTS = ("td3", "td3_sc", "sf", "sf_sc")
 DRIFTS = ("periodic", "nonperiodic", "ou", "none")
 K = 9
@@ -31,12 +29,12 @@ SF_TAGS = {"losses/reward_loss", "sf/w_norm"}
 SC_TAGS = {f"consolidation/u{k}_distance" for k in range(2, K + 1)}
 
 
-def run_script(script, args, runs_dir):
-    """Run algorithms/<script>.py as a user would; returns (CompletedProcess, list of run folders)."""
-    env = {k: v for k, v in os.environ.items() if k != "PYTHONPATH"}
-    env["OMP_NUM_THREADS"] = "1"  # the machine is shared; also keeps runs bit-reproducible
-    proc = subprocess.run([sys.executable, f"algorithms/{script}.py", *args, "--runs-dir", str(runs_dir)],
-                          cwd=ROOT, env=env, capture_output=True, text=True, timeout=300)
+def run_script(script, args, runs_dir, cwd=ROOT):
+    """Run <script>.py as a user would: `python algorithms/<script>.py` from the repo root, or `python <script>.py`
+    from `cwd`, where it was copied; returns (CompletedProcess, list of run folders)."""
+    path = f"algorithms/{script}.py" if cwd == ROOT else f"{script}.py"
+    proc = subprocess.run([sys.executable, path, *args, "--runs-dir", str(runs_dir)], cwd=cwd, env=user_env(),
+                          capture_output=True, text=True, timeout=300)
     return proc, sorted(Path(runs_dir).glob("*")) if Path(runs_dir).exists() else []
 
 
@@ -61,14 +59,6 @@ def scalars(run_dir):
     acc = EventAccumulator(str(run_dir), size_guidance={"scalars": 0})
     acc.Reload()
     return {tag: [e.value for e in acc.Scalars(tag)] for tag in acc.Tags()["scalars"]}
-
-
-def load_script(name):
-    spec = importlib.util.spec_from_file_location(f"continuous_{name}", ROOT / "algorithms" / f"{name}.py")
-    module = importlib.util.module_from_spec(spec)
-    sys.modules[spec.name] = module  # inspect.getsource of its classes needs it
-    spec.loader.exec_module(module)  # no side effects: everything runs under __main__
-    return module
 
 
 # ---------------------------------------------------------------------------------------------------------------
@@ -245,18 +235,13 @@ def test_sc_consolidates_exactly_the_right_params(script, side, tmp_path_factory
         assert {k.split(".")[0] for k in model["sf"]} == {"feature_task", "heads"}
 
 
-
 def test_script_runs_when_copied_next_to_the_shared_modules(tmp_path):
     """The design promise: copy one script with envs.py and consolidation.py anywhere and run it there."""
     import shutil
 
     for path in (ROOT / "algorithms" / "sf_sc.py", ROOT / "envs.py", ROOT / "consolidation.py"):
         shutil.copy(path, tmp_path)
-    env = {k: v for k, v in os.environ.items() if k != "PYTHONPATH"}
-    env["OMP_NUM_THREADS"] = "1"
     args = [*TINY, "--total-timesteps", "1000", "--eval-frequency", "1000"]  # later flags win in tyro
-    proc = subprocess.run([sys.executable, "sf_sc.py", *args], cwd=tmp_path, env=env, capture_output=True,
-                          text=True, timeout=300)
+    proc, (run_dir,) = run_script("sf_sc", args, tmp_path / "runs", cwd=tmp_path)
     assert proc.returncode == 0, proc.stderr[-3000:]
-    (run_dir,) = (tmp_path / "runs").iterdir()
     assert json.loads((run_dir / "summary.json").read_text())["status"] == "ok"

@@ -131,7 +131,7 @@ def test_suite_task_mapping():
 def test_mass_never_compounds_and_changes_only_every_10_episodes(body):
     from dm_control import suite
 
-    fresh = suite.load(body.domain, body.task).physics.model  # nominal values from a model nobody touched
+    fresh = suite.load(body.domain, body.task_name).physics.model  # nominal values from a model nobody touched
     model = body.unwrapped.physics.model
     scales = []
     _, info = body.reset(seed=0)
@@ -343,6 +343,12 @@ def test_task_schedule_switches_at_segment_boundaries_and_truncates():
         tasks.append(info["task"])
     assert truncations == [50, 100]  # the episode running at a switch ends there
     assert tasks[:50] == [1] * 50 and tasks[50:100] == [2] * 50 and tasks[100:] == [1] * 61
+    for task, reward in ((1, 1.0), (2, -1.0)):  # the rewards follow the scheduled task
+        env.tasks = (task,)
+        env.reset()
+        env.agent.pos, env.agent.dir = env.green.pos + np.array([1.0, 0.0, 0.0]), math.pi  # facing the green box
+        *_, step_reward, terminated, _, info = env.step(2)
+        assert (step_reward, terminated, info["task"]) == (reward, True, task)
     env.close()
 
 

@@ -4,35 +4,23 @@ The pixel replay memory (each frame stored once, n-step returns computed at samp
 independent reference built from the episode log, across terminal and truncated episode ends and the circular
 wrap; the scripts themselves run as a user runs them (`python algorithms/X.py ...`, no PYTHONPATH) at tiny sizes.
 """
-import importlib.util
 import inspect
 import json
 import math
-import os
 import subprocess
 import sys
-from pathlib import Path
 
 import numpy as np
 import pytest
+from util import ROOT, load_script, user_env
 
-ROOT = Path(__file__).resolve().parent.parent
 SCRIPTS = ("dqn", "dqn_sc", "dqn_sf", "dqn_sf_sc")
 K = 9  # default number of consolidation variables
 
 
-def load(name):
-    """Import algorithms/<name>.py as a module (its main block does not run)."""
-    spec = importlib.util.spec_from_file_location(f"fourrooms_{name}", ROOT / "algorithms" / f"{name}.py")
-    module = importlib.util.module_from_spec(spec)
-    sys.modules[spec.name] = module  # inspect.getsource looks the module up there
-    spec.loader.exec_module(module)
-    return module
-
-
 @pytest.fixture(scope="module")
 def dqn():
-    return load("dqn")
+    return load_script("dqn")
 
 
 # ----------------------------------------------------------------------------------------------------------
@@ -113,7 +101,7 @@ def check_samples(rb, rec, n, gamma, draws=400):
 def test_replay_buffer_is_the_same_code_in_all_four_scripts(dqn):
     source = inspect.getsource(dqn.ReplayBuffer) + inspect.getsource(dqn.Batch)
     for name in SCRIPTS[1:]:
-        other = load(name)
+        other = load_script(name)
         assert inspect.getsource(other.ReplayBuffer) + inspect.getsource(other.Batch) == source, name
 
 
@@ -210,35 +198,6 @@ def test_steps_to_threshold(dqn):
     assert dqn.steps_to_threshold(steps, lengths, completed, 200, 4, 1000) == [None, 0, None, 100]
 
 
-def test_task_switches_at_segment_boundary_and_reward_reverses():
-    sys.path.insert(0, str(ROOT))
-    import envs
-
-    env = envs.make_env("fourrooms", drift="none", seed=0, tasks=(1, 2), steps_per_task=20, obs_size=16)
-    u = env.unwrapped
-
-    def touch_green():
-        u.agent.pos, u.agent.dir = np.array([0.5, 0.0, 1.5]), 0.0  # facing the green box at (1.5, 0, 1.5)
-        return env.step(2)  # move forward
-
-    env.reset(seed=0)
-    _, reward, terminated, _, info = touch_green()
-    assert (reward, terminated, info["task"]) == (1.0, True, 1)
-    env.reset()
-    steps = 1
-    while True:
-        _, _, terminated, truncated, info = env.step(0)  # turning in place never reaches a box
-        steps += 1
-        if terminated or truncated:
-            break
-    assert truncated and steps == 20 and info["task"] == 1  # the episode running at the switch is truncated
-    _, info = env.reset()
-    assert info["task"] == 2
-    _, reward, terminated, _, info = touch_green()
-    assert (reward, terminated, info["task"]) == (-1.0, True, 2)  # task 2: green is -1
-    env.close()
-
-
 # ----------------------------------------------------------------------------------------------------------
 # The scripts, run as a user runs them
 # ----------------------------------------------------------------------------------------------------------
@@ -258,13 +217,6 @@ def expected_tags(name):
     if name.endswith("sc"):
         tags |= {f"consolidation/u{k}_distance" for k in range(2, K + 1)}
     return tags
-
-
-def user_env():
-    env = dict(os.environ)
-    env.pop("PYTHONPATH", None)
-    env.setdefault("OMP_NUM_THREADS", "1")
-    return env
 
 
 def start(name, cwd, *extra):
