@@ -1,27 +1,32 @@
 """TD3 + synaptic consolidation of the critics (the paper's "TD3 + SC") on a drifting DeepMind Control body.
 
-Synaptic consolidation (paper Section 4, Eqs. 11-14; SPEC section 5): every parameter of both critics is the
-first of a chain of K variables; `Consolidation.step()` runs right after each critic optimizer step. The
+Synaptic consolidation (paper Section 4, Eqs. 12-14; docs/consolidation.md): every parameter of both critics is
+the first of a chain of K variables; `consolidation.step()` runs right after each critic optimizer step. The
 target critics are soft-updated from the live (u_1) parameters. Everything else is td3.py:
 
 Twin Delayed DDPG (Fujimoto et al. 2018): twin critics, clipped double-Q target (min over the target critics),
 target policy smoothing, delayed actor and target updates; plus the n-step returns of the paper's base agent
-(Yarats et al. 2021). Paper Section 5 and Appendix "MuJoCo" (tables "MuJoCo Environment Specific Parameters",
-"Simple SF with Synaptic Consolidation Hyperparameters"); constants in SPEC section 7.
+(Yarats et al. 2021). Paper Section 5 and Appendix "Experimental details: MuJoCo" (tables "MuJoCo Environment
+Specific Parameters", "Simple SF with Synaptic Consolidation Hyperparameters"); details in docs/continuous.md.
 
     python algorithms/td3_sc.py --env-id humanoid --drift ou
     python algorithms/td3_sc.py --env-id cheetah --hidden-dim 256 --batch-size 256 --total-timesteps 50000  # CPU
+    python algorithms/td3_sc.py --resume runs/<run folder>  # continue an interrupted run from its checkpoint
 """
 import copy
 import dataclasses
+import importlib.util
 import json
+import math
 import os
 import random
+import signal
 import sys
 import time
+from collections import deque
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Optional
+from typing import Literal, Optional
 
 import numpy as np
 import torch
@@ -41,25 +46,35 @@ class Args:
     exp_name: str = os.path.basename(__file__)[: -len(".py")]
     """the name of this experiment"""
     seed: int = 1
-    """seed of the experiment"""
+    """seed of the experiment (torch, numpy, random, the env's drift; eval env: seed + 100)"""
     torch_deterministic: bool = True
-    """if toggled, `torch.backends.cudnn.deterministic=True`"""
+    """if toggled, deterministic torch algorithms (`torch.use_deterministic_algorithms`, cudnn, cuBLAS workspace)"""
     cuda: bool = True
     """if toggled, cuda will be enabled when available"""
+    track: bool = False
+    """if toggled, this experiment will be tracked with Weights and Biases (needs `pip install wandb`)"""
+    wandb_project_name: str = "fast-slow-sf"
+    """the wandb's project name"""
+    wandb_entity: Optional[str] = None
+    """the entity (team) of wandb's project"""
     save_model: bool = False
-    """whether to save the model state dicts into `{runs_dir}/{run_name}/{exp_name}.pt`"""
+    """whether to save the live parameters into `{runs_dir}/{run_name}/{exp_name}.pt` at the end"""
     runs_dir: str = "runs"
-    """folder that receives `{run_name}/` (TensorBoard events, summary.json, saved model)"""
+    """folder that receives `{run_name}/` (TensorBoard events, summary.json, checkpoint, saved model)"""
     progress: bool = True
     """print a progress line to stderr about every 10 seconds"""
+    checkpoint_frequency: int = 100_000
+    """env steps between checkpoints (written at the first episode end after each multiple; 0: none)"""
+    resume: Optional[str] = None
+    """a run folder to continue from its checkpoint.pt, with that run's saved arguments"""
 
-    # Environment (SPEC section 2)
+    # Environment (paper Appendix "Environments: Continuous Control in MuJoCo"; docs/envs.md)
     env_id: str = "humanoid"
     """cheetah, walker, quadruped, humanoid, or any dm_control `domain-task`"""
-    drift: str = "periodic"
-    """drift process of the mass scale: periodic, nonperiodic, ou, none"""
-    severity: str = "severe"
-    """drift amplitude: mild, moderate, severe (25 / 50 / 100 % of a_max)"""
+    drift: Literal["periodic", "nonperiodic", "ou", "none"] = "periodic"
+    """drift process of the mass scale"""
+    severity: Literal["mild", "moderate", "severe"] = "severe"
+    """drift amplitude: 25 / 50 / 100 % of a_max"""
     a_max: float = 0.8
     """maximum relative mass change: the mass scale lies in [1 - severity * a_max, 1 + severity * a_max]"""
     drift_period: Optional[int] = None
@@ -67,7 +82,7 @@ class Args:
     episodes_per_change: int = 10
     """episodes between two changes of the mass scale"""
 
-    # Algorithm (SPEC section 7)
+    # Algorithm (paper tables "MuJoCo Environment Specific Parameters", "Simple SF with SC Hyperparameters")
     total_timesteps: Optional[int] = None
     """total env steps; None = the paper budget for the body (2M; humanoid 3M)"""
     learning_rate: float = 1e-4
@@ -86,10 +101,10 @@ class Args:
     """n of the n-step returns (built at sampling time; never across an episode end)"""
     learning_starts: int = 5000
     """env steps of uniformly random actions before learning starts"""
-    update_frequency: int = 2
-    """env steps per gradient update"""
+    train_frequency: int = 2
+    """env steps between gradient updates"""
     policy_frequency: int = 2
-    """critic updates per actor (and target) update (TD3's delay)"""
+    """critic updates per actor (and target) update, TD3's delay (CleanRL's counts env steps; this counts updates)"""
     exploration_noise: float = 0.2
     """std of the Gaussian exploration noise"""
     policy_noise: float = 0.2
@@ -97,7 +112,7 @@ class Args:
     noise_clip: float = 0.3
     """clip of the target policy smoothing noise"""
 
-    # Synaptic consolidation (paper table "Simple SF with Synaptic Consolidation Hyperparameters", SPEC section 5)
+    # Synaptic consolidation (paper Section 4, table "Simple SF with Synaptic Consolidation Hyperparameters")
     num_consolidation_variables: int = 9
     """K, the number of variables u_1..u_K of each consolidated parameter (u_1 is the live parameter)"""
     g12: float = 0.125
@@ -119,31 +134,37 @@ def paper_budget(env_id):
 
 
 def validate(args):
-    """Refuse bad input before any work (ValueError with the valid choices)."""
+    """Refuse bad input before any work (ValueError saying what is wrong)."""
     envs.check_env_id(args.env_id)
     if args.env_id == envs.FOURROOMS:
         raise ValueError("this script is for the DeepMind Control bodies; four rooms has discrete actions")
-    if args.drift not in envs.DRIFTS:
-        raise ValueError(f"unknown drift {args.drift!r}; valid: {', '.join(envs.DRIFTS)}")
-    if args.severity not in envs.SEVERITIES:
-        raise ValueError(f"unknown severity {args.severity!r}; valid: {', '.join(envs.SEVERITIES)}")
-    positive = ["total_timesteps", "buffer_size", "batch_size", "hidden_dim", "n_step", "update_frequency",
-                "policy_frequency", "eval_frequency", "eval_episodes", "learning_rate", "tau", "episodes_per_change",
-                "num_consolidation_variables", "g12", "c1", "consolidation_lr"]
+    positive = ["total_timesteps", "buffer_size", "batch_size", "hidden_dim", "n_step", "train_frequency",
+                "policy_frequency", "eval_frequency", "eval_episodes", "learning_rate", "tau", "episodes_per_change"]
     positive += ["drift_period"] if args.drift_period is not None else []
+    positive += ["g12", "c1", "consolidation_lr"]
     if args.num_consolidation_variables < 2:
         raise ValueError(f"--num-consolidation-variables must be >= 2, got {args.num_consolidation_variables}")
     for name in positive:
         if not getattr(args, name) > 0:
             raise ValueError(f"--{name.replace('_', '-')} must be > 0, got {getattr(args, name)}")
-    for name in ["learning_starts", "exploration_noise", "policy_noise", "noise_clip"]:
+    for name in ["learning_starts", "exploration_noise", "policy_noise", "noise_clip", "checkpoint_frequency"]:
         if not getattr(args, name) >= 0:
             raise ValueError(f"--{name.replace('_', '-')} must be >= 0, got {getattr(args, name)}")
     if not args.learning_starts < args.total_timesteps:
         raise ValueError(f"--learning-starts ({args.learning_starts}) must be < --total-timesteps "
                          f"({args.total_timesteps})")
+    if args.batch_size > args.buffer_size:
+        raise ValueError(f"--batch-size ({args.batch_size}) must be <= --buffer-size ({args.buffer_size})")
     if not (0 <= args.gamma <= 1 and args.tau <= 1 and 0 <= args.a_max < 1):
         raise ValueError("need 0 <= gamma <= 1, 0 < tau <= 1 and 0 <= a_max < 1")
+    if args.track and importlib.util.find_spec("wandb") is None:
+        raise ValueError("--track needs Weights and Biases: pip install wandb")
+
+
+def fail(message):
+    """Bad input: one line and exit status 2, before any work (no run folder, no traceback)."""
+    print(f"error: {message}", file=sys.stderr)
+    sys.exit(2)
 
 
 class ReplayBuffer:
@@ -182,6 +203,16 @@ class ReplayBuffer:
         return dict(obs=self.obs[idx], actions=self.actions[idx], returns=returns, next_obs=self.next_obs[last],
                     discounts=discounts * bootstrap, rewards=self.rewards[idx], next_obs_1=self.next_obs[idx])
 
+    def state_dict(self):
+        """The filled part of the arrays (as tensors: torch.save writes them without a copy) and the sampler."""
+        n = len(self)
+        arrays = {name: torch.from_numpy(getattr(self, name)[:n]) for name in self.ARRAYS}
+        return {**arrays, "pos": self.pos, "full": self.full, "rng": self.rng.bit_generator.state}
+
+    def load_state_dict(self, state):
+        for name in self.ARRAYS:
+            getattr(self, name)[: len(state[name])] = state[name].numpy()
+        self.pos, self.full, self.rng.bit_generator.state = state["pos"], state["full"], state["rng"]
 
 class QNetwork(nn.Module):
     def __init__(self, obs_dim, act_dim, hidden_dim):
@@ -203,6 +234,42 @@ class Actor(nn.Module):
 
     def forward(self, x):
         return self.net(x)
+
+
+def td_target(data, target_actor, qf1_target, qf2_target, policy_noise, noise_clip):
+    """TD3's clipped double-Q target with target policy smoothing, on the n-step return:
+    y = R^(k) + gamma^k min_i Q'_i(s_{t+k}, clip(pi'(s_{t+k}) + clip(eps, -c, c), -1, 1)),  eps ~ N(0, sigma^2)."""
+    with torch.no_grad():
+        clipped_noise = (torch.randn_like(data["actions"]) * policy_noise).clamp(-noise_clip, noise_clip)
+        next_actions = (target_actor(data["next_obs"]) + clipped_noise).clamp(-1.0, 1.0)
+        qf1_next_target = qf1_target(data["next_obs"], next_actions)
+        qf2_next_target = qf2_target(data["next_obs"], next_actions)
+        min_qf_next_target = torch.min(qf1_next_target, qf2_next_target)
+        return data["returns"] + data["discounts"] * min_qf_next_target
+
+
+def update_critics(data, next_q_value, qf1, qf2, q_optimizer, consolidation):
+    """One Adam step on the critics' TD losses 0.5 (y - Q_i(s, a))^2 (paper Eq. 6, with Q in place of psi^T w)."""
+    qf1_a_values = qf1(data["obs"], data["actions"])
+    qf2_a_values = qf2(data["obs"], data["actions"])
+    qf1_loss = 0.5 * F.mse_loss(qf1_a_values, next_q_value)
+    qf2_loss = 0.5 * F.mse_loss(qf2_a_values, next_q_value)
+    qf_loss = qf1_loss + qf2_loss
+
+    q_optimizer.zero_grad()
+    qf_loss.backward()
+    q_optimizer.step()
+    consolidation.step()  # Euler step, Eqs. 12-14, on [u_1^(t+1/2); u_2 .. u_K]: after the gradient step
+    return qf1_a_values.detach(), qf1_loss.detach(), qf2_loss.detach()
+
+
+def update_actor(data, actor, qf1, actor_optimizer):
+    """One Adam step of the actor on -Q_1(s, pi(s)) (the critics' gradients are cleared before their next step)."""
+    actor_loss = -qf1(data["obs"], actor(data["obs"])).mean()
+    actor_optimizer.zero_grad()
+    actor_loss.backward()
+    actor_optimizer.step()
+    return actor_loss.detach()
 
 
 def soft_update(net, target, tau):
@@ -229,53 +296,160 @@ def write_summary(path, summary):
     path.write_text(json.dumps(summary, indent=2, default=str))
 
 
+def save_checkpoint(path, state):
+    """torch.save to a temporary file, then an atomic rename: a crash mid-write keeps the previous checkpoint."""
+    tmp = path.with_name(path.name + ".tmp")
+    torch.save(state, tmp)
+    os.replace(tmp, path)
+
+
+def hms(seconds):
+    seconds = int(seconds)
+    return f"{seconds // 3600}:{seconds % 3600 // 60:02d}:{seconds % 60:02d}"
+
+
+class Progress:
+    """A progress line about every 10 s. Its rate (and the ETA) is measured over the last few minutes of the
+    current phase only: the random-action phase before learning starts runs many times faster than training."""
+
+    def __init__(self, total, learning_starts, step=0, interval=10.0):
+        self.total, self.learning_starts, self.interval, self.last = total, learning_starts, interval, time.time()
+        self.marks = deque([(self.last, step)], maxlen=30)  # (time, step), one per line: ~5 minutes
+
+    def line(self, step, last_return, now):
+        learning = step > self.learning_starts
+        if self.marks and (self.marks[0][1] > self.learning_starts) != learning:
+            self.marks.clear()  # a new phase: its rate starts from here
+        self.marks.append((now, step))
+        (t0, s0), episode = self.marks[0], "-" if last_return is None else f"{last_return:.1f}"
+        rate = (step - s0) / (now - t0) if now > t0 else None
+        if rate is None or rate <= 0:
+            sps, eta = "-", "ETA -"
+        elif learning:
+            sps, eta = f"{rate:.0f}", f"ETA {hms((self.total - step) / rate)}"
+        else:
+            sps, eta = f"{rate:.0f}", f"learning starts in {hms((self.learning_starts - step) / rate)}"
+        return (f"{step}/{self.total} ({100 * step / self.total:.1f}%) SPS {sps} {eta} "
+                f"last episodic return {episode}")
+
+    def __call__(self, step, last_return):
+        now = time.time()
+        if now - self.last >= self.interval:
+            self.last = now
+            print(self.line(step, last_return, now), file=sys.stderr, flush=True)
+
+
 if __name__ == "__main__":
     args = tyro.cli(Args)
+    checkpoint = None
+    if args.resume is not None:  # continue that run with its own arguments
+        run_dir = Path(args.resume)
+        if (run_dir / "summary.json").is_file() and json.loads((run_dir / "summary.json").read_text())["status"] == "ok":
+            fail(f"--resume {args.resume}: that run has already finished")
+        if not (run_dir / "checkpoint.pt").is_file():
+            fail(f"--resume {args.resume}: no checkpoint.pt in that folder")
+        checkpoint = torch.load(run_dir / "checkpoint.pt", weights_only=False)
+        args = Args(**{**checkpoint["args"], "progress": args.progress, "resume": args.resume})
     if args.total_timesteps is None:
         args.total_timesteps = paper_budget(args.env_id)
-    validate(args)
-    run_name = f"{args.env_id}__{args.exp_name}__{args.seed}__{int(time.time())}"
-    run_dir = Path(args.runs_dir) / run_name
-    writer = SummaryWriter(str(run_dir))
-    writer.add_text("hyperparameters", "|param|value|\n|-|-|\n%s" % (
-        "\n".join([f"|{key}|{value}|" for key, value in vars(args).items()])))
+    try:
+        validate(args)
+    except ValueError as e:
+        fail(e)
+    run_name = checkpoint["run_name"] if checkpoint else f"{args.env_id}__{args.exp_name}__{args.seed}__{int(time.time())}"
+    run_dir = Path(args.resume) if checkpoint else Path(args.runs_dir) / run_name
+    if args.track:
+        import wandb
+
+        wandb.init(project=args.wandb_project_name, entity=args.wandb_entity, sync_tensorboard=True,
+                   config=vars(args), name=run_name, id=run_name, resume="allow", save_code=True)
+    # a resumed run drops what the interrupted one logged after its checkpoint
+    writer = SummaryWriter(str(run_dir), purge_step=checkpoint["loop"]["global_step"] + 1 if checkpoint else None)
+    if not checkpoint:
+        writer.add_text("hyperparameters", "|param|value|\n|-|-|\n%s" % (
+            "\n".join([f"|{key}|{value}|" for key, value in vars(args).items()])))
 
     random.seed(args.seed)
     np.random.seed(args.seed)
     torch.manual_seed(args.seed)
+    if args.torch_deterministic:
+        os.environ.setdefault("CUBLAS_WORKSPACE_CONFIG", ":4096:8")  # cuBLAS reproducibility; before CUDA starts
     torch.backends.cudnn.deterministic = args.torch_deterministic
+    torch.use_deterministic_algorithms(args.torch_deterministic)
     device = torch.device("cuda" if torch.cuda.is_available() and args.cuda else "cpu")
 
-    env_kwargs = dict(a_max=args.a_max, episodes_per_change=args.episodes_per_change)
-    if args.drift_period is not None:
-        env_kwargs["period"] = args.drift_period
-    env = envs.make_env(args.env_id, args.drift, args.severity, args.seed, **env_kwargs)
-    eval_env = envs.make_env(args.env_id, args.drift, args.severity, args.seed + 100, **env_kwargs)
-    env.action_space.seed(args.seed)
-    obs_dim, act_dim = env.observation_space.shape[0], env.action_space.shape[0]
+    eval_steps, eval_returns, losses, status, error, env, eval_env = [], [], {}, "ok", None, None, None
+    global_step, n_updates, actor_loss, eval_time, last_return, start_step = 0, 0, None, 0.0, None, 0
+    start_time, stop_requested = time.time(), False
 
-    actor = Actor(obs_dim, act_dim, args.hidden_dim).to(device)
-    qf1 = QNetwork(obs_dim, act_dim, args.hidden_dim).to(device)
-    qf2 = QNetwork(obs_dim, act_dim, args.hidden_dim).to(device)
-    target_actor, qf1_target, qf2_target = copy.deepcopy(actor), copy.deepcopy(qf1), copy.deepcopy(qf2)
-    q_optimizer = optim.Adam(list(qf1.parameters()) + list(qf2.parameters()), lr=args.learning_rate)
-    actor_optimizer = optim.Adam(list(actor.parameters()), lr=args.learning_rate)
-    consolidation = Consolidation(list(qf1.parameters()) + list(qf2.parameters()),  # after the deepcopies
-                                  args.num_consolidation_variables, args.g12, args.c1, args.consolidation_lr)
-    rb = ReplayBuffer(args.buffer_size, obs_dim, act_dim, args.n_step, args.gamma, args.seed)
+    def request_stop(signum, frame):
+        global stop_requested
+        stop_requested = True
+        signal.signal(signal.SIGINT, signal.default_int_handler)  # a second Ctrl-C stops at once
+        print("\nstopping at the end of this episode (Ctrl-C again to stop now)", file=sys.stderr, flush=True)
 
-    def policy(obs):
-        with torch.no_grad():
-            return actor(torch.as_tensor(obs, device=device)[None]).cpu().numpy()[0]
-
-    eval_steps, eval_returns, status, error = [], [], "ok", None
-    global_step, n_updates, actor_loss, eval_time, last_return = 0, 0, None, 0.0, float("nan")
-    start_time = last_print = time.time()
+    signal.signal(signal.SIGINT, request_stop)
     try:
-        obs, info = env.reset(seed=args.seed)
-        eval_env.reset(seed=args.seed + 100)
-        episode_return, episode_length = 0.0, 0
-        for global_step in range(1, args.total_timesteps + 1):
+        env_kwargs = dict(a_max=args.a_max, episodes_per_change=args.episodes_per_change)
+        if args.drift_period is not None:
+            env_kwargs["period"] = args.drift_period
+        env = envs.make_env(args.env_id, args.drift, args.severity, args.seed, **env_kwargs)
+        eval_env = envs.make_env(args.env_id, args.drift, args.severity, args.seed + 100, **env_kwargs)
+        env.action_space.seed(args.seed)
+        obs_dim, act_dim = env.observation_space.shape[0], env.action_space.shape[0]
+
+        actor = Actor(obs_dim, act_dim, args.hidden_dim).to(device)
+        qf1 = QNetwork(obs_dim, act_dim, args.hidden_dim).to(device)
+        qf2 = QNetwork(obs_dim, act_dim, args.hidden_dim).to(device)
+        target_actor, qf1_target, qf2_target = copy.deepcopy(actor), copy.deepcopy(qf1), copy.deepcopy(qf2)
+        q_optimizer = optim.Adam(list(qf1.parameters()) + list(qf2.parameters()), lr=args.learning_rate)
+        actor_optimizer = optim.Adam(list(actor.parameters()), lr=args.learning_rate)
+        consolidation = Consolidation(list(qf1.parameters()) + list(qf2.parameters()),  # after the deepcopies
+                                      args.num_consolidation_variables, args.g12, args.c1, args.consolidation_lr)
+        rb = ReplayBuffer(args.buffer_size, obs_dim, act_dim, args.n_step, args.gamma, args.seed)
+        stateful = dict(actor=actor, qf1=qf1, qf2=qf2, target_actor=target_actor, qf1_target=qf1_target,
+                        qf2_target=qf2_target, q_optimizer=q_optimizer, actor_optimizer=actor_optimizer, rb=rb)
+        stateful["consolidation"] = consolidation  # the whole chain, u_2..u_K included
+
+        def policy(obs):
+            with torch.no_grad():
+                return actor(torch.as_tensor(obs, device=device)[None]).cpu().numpy()[0]
+
+        print(f"{args.exp_name}: {args.env_id}, drift {args.drift} ({args.severity}), seed {args.seed}, device {device}, "
+              f"hidden {args.hidden_dim}, batch {args.batch_size}, {args.total_timesteps} steps; run folder {run_dir}",
+              file=sys.stderr, flush=True)
+        if device.type == "cpu" and max(args.hidden_dim, args.batch_size) >= 1024:  # the paper's sizes
+            x, a, tic = torch.ones(args.batch_size, obs_dim), torch.ones(args.batch_size, act_dim), time.time()
+            for _ in range(3):
+                qf1(x, a).sum().backward()
+            qf1.zero_grad()  # ~4 such passes an update: two critics, the targets, half an actor step
+            estimate = (time.time() - tic) / 3 * 4 * (args.total_timesteps - args.learning_starts) / args.train_frequency
+            print(f"warning: paper-scale networks on the CPU: roughly {hms(estimate)} for {args.total_timesteps} "
+                  f"steps; for a CPU run try --hidden-dim 256 --batch-size 256 --total-timesteps 50000", file=sys.stderr)
+
+        if checkpoint:  # everything as it was at the end of the checkpoint's step; the env resets from there
+            for name, obj in stateful.items():
+                obj.load_state_dict(checkpoint[name])
+            env.unwrapped.load_state_dict(checkpoint["env"])
+            eval_env.unwrapped.load_state_dict(checkpoint["eval_env"])
+            (start_step, n_updates, actor_loss, last_return, eval_steps, eval_returns, losses, eval_time,
+             elapsed) = (checkpoint["loop"][k] for k in ("global_step", "n_updates", "actor_loss", "last_return",
+                                                         "eval_steps", "eval_returns", "losses", "eval_time", "elapsed"))
+            start_time, rng = time.time() - elapsed, checkpoint["rng"]
+            random.setstate(rng["python"])
+            np.random.set_state(rng["numpy"])
+            torch.set_rng_state(rng["torch"])
+            if rng["cuda"] is not None:
+                torch.cuda.set_rng_state_all(rng["cuda"])
+            obs, info = env.reset()
+        else:
+            obs, info = env.reset(seed=args.seed)
+            eval_env.reset(seed=args.seed + 100)
+        every = args.checkpoint_frequency or math.inf  # a checkpoint at the first episode end after each multiple
+        next_checkpoint = (start_step // every + 1) * every
+        episode_return, episode_length, checkpoint_due = 0.0, 0, False
+        progress = Progress(args.total_timesteps, args.learning_starts, start_step)
+        for global_step in range(start_step + 1, args.total_timesteps + 1):
             # ALGO LOGIC: put action logic here
             if global_step <= args.learning_starts:
                 action = env.action_space.sample()
@@ -295,57 +469,37 @@ if __name__ == "__main__":
                 writer.add_scalar("charts/episodic_length", episode_length, global_step)
                 writer.add_scalar("drift/value", info["drift"], global_step)
                 last_return, episode_return, episode_length = episode_return, 0.0, 0
+                checkpoint_due = stop_requested or global_step >= next_checkpoint
+                if checkpoint_due:
+                    env_state = env.unwrapped.state_dict()  # before the reset: a resumed run resets from here
                 obs, info = env.reset()
             elif global_step % 100 == 0:
                 writer.add_scalar("drift/value", info["drift"], global_step)
 
             # ALGO LOGIC: training.
-            if global_step > args.learning_starts and global_step % args.update_frequency == 0:
+            if global_step > args.learning_starts and global_step % args.train_frequency == 0:
                 data = {k: torch.as_tensor(v, device=device) for k, v in rb.sample(args.batch_size).items()}
                 n_updates += 1
-                with torch.no_grad():
-                    clipped_noise = (torch.randn_like(data["actions"]) * args.policy_noise).clamp(
-                        -args.noise_clip, args.noise_clip)
-                    next_actions = (target_actor(data["next_obs"]) + clipped_noise).clamp(-1.0, 1.0)
-                    qf1_next_target = qf1_target(data["next_obs"], next_actions)
-                    qf2_next_target = qf2_target(data["next_obs"], next_actions)
-                    min_qf_next_target = torch.min(qf1_next_target, qf2_next_target)
-                    next_q_value = data["returns"] + data["discounts"] * min_qf_next_target
-
-                qf1_a_values = qf1(data["obs"], data["actions"])
-                qf2_a_values = qf2(data["obs"], data["actions"])
-                qf1_loss = F.mse_loss(qf1_a_values, next_q_value)
-                qf2_loss = F.mse_loss(qf2_a_values, next_q_value)
-                qf_loss = qf1_loss + qf2_loss
-
-                q_optimizer.zero_grad()
-                qf_loss.backward()
-                q_optimizer.step()
-                consolidation.step()  # Euler step, Eqs. 12-14, on [u_1^(t+1/2); u_2 .. u_K]
+                next_q_value = td_target(data, target_actor, qf1_target, qf2_target, args.policy_noise, args.noise_clip)
+                qf1_a_values, qf1_loss, qf2_loss = update_critics(data, next_q_value, qf1, qf2, q_optimizer, consolidation)
 
                 if n_updates % args.policy_frequency == 0:
-                    actor_loss = -qf1(data["obs"], actor(data["obs"])).mean()
-                    actor_optimizer.zero_grad()
-                    actor_loss.backward()
-                    actor_optimizer.step()
-
+                    actor_loss = update_actor(data, actor, qf1, actor_optimizer)
                     soft_update(actor, target_actor, args.tau)
                     soft_update(qf1, qf1_target, args.tau)
                     soft_update(qf2, qf2_target, args.tau)
 
                 if n_updates % 100 == 0:
-                    losses = {"qf_loss": qf_loss, "actor_loss": actor_loss}
-                    for name, value in losses.items():
-                        if value is not None and not torch.isfinite(value):
-                            raise RuntimeError(f"non-finite {name} at step {global_step}: {value.item()}")
-                    writer.add_scalar("losses/qf1_values", qf1_a_values.mean().item(), global_step)
-                    writer.add_scalar("losses/qf1_loss", qf1_loss.item(), global_step)
-                    writer.add_scalar("losses/qf2_loss", qf2_loss.item(), global_step)
-                    writer.add_scalar("losses/qf_loss", qf_loss.item() / 2.0, global_step)
+                    logged = {"losses/qf1_values": qf1_a_values.mean(), "losses/qf1_loss": qf1_loss,
+                              "losses/qf2_loss": qf2_loss, "losses/qf_loss": (qf1_loss + qf2_loss) / 2.0}
                     if actor_loss is not None:
-                        writer.add_scalar("losses/actor_loss", actor_loss.item(), global_step)
-                    for k, distance in enumerate(consolidation.distances().tolist(), start=2):
-                        writer.add_scalar(f"consolidation/u{k}_distance", distance, global_step)
+                        logged["losses/actor_loss"] = actor_loss
+                    logged.update({f"consolidation/u{k}_distance": d for k, d in enumerate(consolidation.distances(), 2)})
+                    for tag, value in logged.items():
+                        if not torch.isfinite(value):
+                            raise RuntimeError(f"non-finite {tag} at step {global_step}: {value.item()}")
+                        losses[tag] = value.item()
+                        writer.add_scalar(tag, losses[tag], global_step)
                     sps = int(global_step / (time.time() - start_time - eval_time))
                     writer.add_scalar("charts/SPS", sps, global_step)
 
@@ -358,19 +512,32 @@ if __name__ == "__main__":
                 writer.add_scalar("eval/auc", float(np.trapezoid(eval_returns, eval_steps)), global_step)
                 eval_time += time.time() - eval_start
 
-            if args.progress and time.time() - last_print > 10:
-                last_print, elapsed = time.time(), time.time() - start_time
-                eta = int((args.total_timesteps - global_step) * elapsed / global_step)
-                print(f"{global_step}/{args.total_timesteps} ({100 * global_step / args.total_timesteps:.1f}%) "
-                      f"SPS {global_step / elapsed:.0f} ETA {eta // 3600}:{eta % 3600 // 60:02d}:{eta % 60:02d} "
-                      f"last episodic return {last_return:.1f}", file=sys.stderr, flush=True)
+            if checkpoint_due:  # the end of a step at which an episode ended: a resumed run continues from here
+                writer.flush()  # what was logged up to here is kept; a resumed run purges only later steps
+                save_checkpoint(run_dir / "checkpoint.pt", dict(
+                    args=dataclasses.asdict(args), run_name=run_name, **{k: v.state_dict() for k, v in stateful.items()},
+                    env=env_state, eval_env=eval_env.unwrapped.state_dict(),
+                    rng=dict(python=random.getstate(), numpy=np.random.get_state(), torch=torch.get_rng_state(),
+                             cuda=torch.cuda.get_rng_state_all() if device.type == "cuda" else None),
+                    loop=dict(global_step=global_step, n_updates=n_updates, actor_loss=actor_loss,
+                              last_return=last_return, eval_steps=eval_steps, eval_returns=eval_returns, losses=losses,
+                              eval_time=eval_time, elapsed=time.time() - start_time)))
+                next_checkpoint = (global_step // every + 1) * every
+                checkpoint_due = False
+                if stop_requested:
+                    status = "interrupted"
+                    break
+            if args.progress:
+                progress(global_step, last_return)
 
-        if args.save_model:
-            model = {"actor": actor.state_dict(), "qf1": qf1.state_dict(), "qf2": qf2.state_dict()}
-            model["consolidation"] = consolidation.state_dict()
+        if args.save_model and status == "ok":  # the live parameters (a copy: no view into anything larger)
+            model = {name: {k: v.clone() for k, v in net.state_dict().items()}
+                     for name, net in (("actor", actor), ("qf1", qf1), ("qf2", qf2))}
             torch.save(model, run_dir / f"{args.exp_name}.pt")
-            print(f"model saved to {run_dir / f'{args.exp_name}.pt'}")
-    except BaseException as e:  # also KeyboardInterrupt: the summary below records the failure
+            print(f"model saved to {run_dir / f'{args.exp_name}.pt'}", file=sys.stderr)
+    except KeyboardInterrupt:  # a second Ctrl-C: stop now; the last checkpoint (if any) stays
+        status = "interrupted"
+    except BaseException as e:
         status, error = "failed", f"{type(e).__name__}: {e}"
         raise
     finally:
@@ -379,9 +546,19 @@ if __name__ == "__main__":
             status=status, error=error, final_eval_return=eval_returns[-1] if eval_returns else None,
             auc=float(np.trapezoid(eval_returns, eval_steps)) if eval_returns else None,
             sps=global_step / max(wall_time - eval_time, 1e-9), wall_time_s=wall_time, eval_time_s=eval_time,
-            global_step=global_step, physics_errors=env.unwrapped.physics_errors,
-            eval_physics_errors=eval_env.unwrapped.physics_errors, eval_steps=eval_steps, eval_returns=eval_returns,
-            args=dataclasses.asdict(args)))
+            global_step=global_step, n_updates=n_updates, device=str(device), losses=losses,
+            physics_errors=env.unwrapped.physics_errors if env else 0,
+            eval_physics_errors=eval_env.unwrapped.physics_errors if eval_env else 0,
+            eval_steps=eval_steps, eval_returns=eval_returns, args=dataclasses.asdict(args)))
         writer.close()
-        env.close()
-        eval_env.close()
+        for opened in (env, eval_env):
+            if opened is not None:
+                opened.close()
+    if status == "interrupted":
+        where = (f"resume with: python {sys.argv[0]} --resume {run_dir}" if (run_dir / "checkpoint.pt").is_file()
+                 else "no checkpoint was written yet")
+        print(f"interrupted at step {global_step}; {where}", file=sys.stderr)
+        sys.exit(130)
+    (run_dir / "checkpoint.pt").unlink(missing_ok=True)  # finished: nothing to resume
+    final = "-" if not eval_returns else f"{eval_returns[-1]:.1f}"
+    print(f"done: final eval return {final}; summary in {run_dir / 'summary.json'}", file=sys.stderr)
