@@ -3,33 +3,40 @@
 Two families, both driven by a drift process indexed by the global environment step t of the whole run:
 
 - DeepMind Control bodies (`cheetah`, `walker`, `quadruped`, `humanoid`, or any suite `domain-task`) whose mass
-  and inertia are scaled by s in [1 - a, 1 + a], a new s every 10 episodes (SPEC section 2);
-- slippery 3D four rooms (`fourrooms`, Miniworld): every step the chosen action is replaced, with a drifting
-  probability p_t, by a uniformly random different action; two tasks with reversed rewards (SPEC section 3).
+  and inertia are scaled by s in [1 - a, 1 + a], a new s every 10 episodes (Section 5.3, Appendices E.2 and F.2).
+  Actions in [-1, 1] are mapped linearly onto each body's dm_control `action_spec()` range (quadruped's
+  actuators are not [-1, 1]);
+- slippery 3D four rooms (`fourrooms`, Miniworld; Appendices E.1 and F.1): every step the chosen action is
+  replaced, with a drifting probability p_t, by a uniformly random different action; two tasks with reversed
+  rewards. "move back" is the authors' action: turn 180 degrees, then one forward step.
 
-Drift processes (`make_drift`): `periodic` noisy sine, `nonperiodic` noisy sine with redrawn half-periods,
-`ou` (Ornstein-Uhlenbeck on the normalised value) and `none` (constant nominal value), at severities
-mild / moderate / severe = 25 / 50 / 100 % of the maximum amplitude.
+Drift processes (`make_drift`, Appendix E): `periodic` noisy sine, `nonperiodic` noisy sine with redrawn
+half-periods, `ou` (Ornstein-Uhlenbeck on the normalised value) and `none` (constant nominal value), at severities
+mild / moderate / severe = 25 / 50 / 100 % of the maximum amplitude (Section 5.3, Appendix T). The parameters
+the paper does not state are chosen and explained in docs/envs.md.
 
 Evaluation under the training conditions: build a second env with `make_env` and call
 `match_drift(eval_env, train_env)` before each evaluation. It freezes the eval env at the training env's
-current drift value (and task) without querying, let alone advancing, the training env's drift clock.
+current drift value (and task) without advancing the training env's drift clock or changing its draws.
 
-This file imports nothing from the project, so it can be copied next to one algorithm script.
+Checkpoints: `env.unwrapped.state_dict()` between an episode's end and the next reset, and
+`load_state_dict(state)` on an env built with the same arguments, continue with `reset()` exactly as the
+original would have (drift process, clocks, held values and every RNG, the action space's included).
+
+Importing this file changes nothing: the headless rendering defaults (MUJOCO_GL=egl, PYGLET_HEADLESS=true) are
+set only right before dm_control or Miniworld is first imported. It imports nothing from the project, so it can
+be copied next to one algorithm script.
 """
 
+import contextlib
+import copy
+import difflib
+import io
+import logging
 import math
 import os
 import sys
 import warnings
-
-# Headless rendering defaults, set before dm_control / miniworld (pyglet) are imported. A user's own
-# setting or a real display wins.
-if not (os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")):
-    os.environ.setdefault("MUJOCO_GL", "egl")
-    os.environ.setdefault("PYGLET_HEADLESS", "true")
-    if "pyglet" in sys.modules:  # imported before us: the env variable is read at import, so set the option
-        sys.modules["pyglet"].options["headless"] = os.environ["PYGLET_HEADLESS"].lower() in ("1", "true")
 
 import gymnasium as gym
 import numpy as np
@@ -39,7 +46,7 @@ DRIFTS = ("periodic", "nonperiodic", "ou", "none")
 BODIES = {"cheetah": "cheetah-run", "walker": "walker-run", "quadruped": "quadruped-run", "humanoid": "humanoid-walk"}
 FOURROOMS = "fourrooms"
 
-# Drift parameters of each family (SPEC sections 1-3); every one can be overridden through make_env.
+# Drift parameters of each family (Appendix E; docs/envs.md); every one can be overridden through make_env.
 MASS_DRIFT = {
     "periodic": dict(period=250_000, phase=0.0, noise_std=0.05),
     "nonperiodic": dict(period=250_000, noise_std=0.05),
@@ -66,13 +73,52 @@ def _gl_error(what, error):
                                        pyglet=os.environ.get("PYGLET_HEADLESS")))
 
 
+def headless_default(name, value):
+    """Set the rendering backend variable `name` to `value` unless the user set it or a real display exists.
+    Called right before dm_control (MUJOCO_GL) or Miniworld (PYGLET_HEADLESS) is first imported, which read it."""
+    if os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY"):
+        return
+    os.environ.setdefault(name, value)
+    if name == "PYGLET_HEADLESS" and "pyglet" in sys.modules:  # pyglet read the variable at its import: set it
+        sys.modules["pyglet"].options["headless"] = os.environ[name].lower() in ("1", "true")
+
+
+class _DropMessages(logging.Filter):
+    """Drops the log records that contain `text`."""
+
+    def __init__(self, text):
+        super().__init__()
+        self.text = text
+
+    def filter(self, record):
+        return self.text not in record.getMessage()
+
+
+@contextlib.contextmanager
+def _quiet_settotalmass():
+    """MuJoCo warns through absl that cheetah.xml's `settotalmass` is deprecated, at every model load; it is
+    dm_control's file and harmless here (we scale the compiled masses ourselves), so drop it during our loads."""
+    logger, drop = logging.getLogger("absl"), _DropMessages("settotalmass")
+    logger.addFilter(drop)
+    try:
+        yield
+    finally:
+        logger.removeFilter(drop)
+
+
 def _suite():
     """dm_control's suite; a missing EGL library becomes an error that says what to install."""
+    headless_default("MUJOCO_GL", "egl")
     try:
         from dm_control import suite
     except (ImportError, AttributeError, RuntimeError) as error:  # PyOpenGL fails with AttributeError
         raise _gl_error("dm_control", error) from error
     return suite
+
+
+def _rng_state(rng):
+    """A numpy Generator's state as a plain dict (picklable); `rng.bit_generator.state = it` restores it."""
+    return rng.bit_generator.state
 
 
 def _choice(name, value, valid):
@@ -224,15 +270,16 @@ def _drift_params(defaults, kind, overrides):
 
 
 # ----------------------------------------------------------------------------------------------------------
-# DeepMind Control bodies with drifting mass (SPEC section 2)
+# DeepMind Control bodies with drifting mass (Section 5.3, Appendices E.2, F.2)
 # ----------------------------------------------------------------------------------------------------------
 _PhysicsError = None  # dm_control's, bound on first use (importing dm_control is slow)
 
 
 class DriftingBody(gym.Env):
-    """A dm_control suite task as a gymnasium env (flat float32 observations, actions in [-1, 1], 1000-step
-    episodes ending in truncation) whose *nominal* body masses and inertias (every body but the world) are
-    scaled by s = drift.value(global step), refreshed at every `episodes_per_change`-th reset.
+    """A dm_control suite task as a gymnasium env (flat float32 observations, 1000-step episodes ending in
+    truncation) whose *nominal* body masses and inertias (every body but the world) are scaled by
+    s = drift.value(global step), refreshed at every `episodes_per_change`-th reset. Actions in [-1, 1] are
+    mapped linearly onto the task's `action_spec()` [minimum, maximum], so -1 / +1 reach each actuator's limits.
 
     `reset(seed=s)` re-seeds the task's initial states and restarts the drift clock with seed s; a plain
     `reset()` keeps the clock running across episodes. A dm_control PhysicsError ends the episode as
@@ -252,7 +299,8 @@ class DriftingBody(gym.Env):
         if episodes_per_change < 1:
             raise ValueError(f"episodes_per_change must be >= 1, got {episodes_per_change}")
         self.domain, self.task_name = domain, task
-        self.dm_env = suite.load(domain, task, task_kwargs={"random": seed})
+        with _quiet_settotalmass():
+            self.dm_env = suite.load(domain, task, task_kwargs={"random": seed})
         self.drift_kind, self.low, self.high = drift_kind, low, high
         self.drift_params, self.episodes_per_change = dict(drift_params or {}), episodes_per_change
         model = self.physics.model
@@ -261,7 +309,12 @@ class DriftingBody(gym.Env):
         self._all_1d = all(len(spec.shape) == 1 for spec in specs)  # then one concatenate flattens it all
         self.observation_space = gym.spaces.Box(-np.inf, np.inf, (sum(int(np.prod(s.shape)) for s in specs),),
                                                 np.float32)
-        self.action_space = gym.spaces.Box(-1.0, 1.0, self.dm_env.action_spec().shape, np.float32)
+        spec = self.dm_env.action_spec()
+        self.action_space = gym.spaces.Box(-1.0, 1.0, spec.shape, np.float32)
+        low, high = np.broadcast_to(spec.minimum, spec.shape), np.broadcast_to(spec.maximum, spec.shape)
+        self._action_scale, self._action_offset = (high - low) / 2, (high + low) / 2  # a -> offset + scale a
+        if (low == -1).all() and (high == 1).all():
+            self._action_scale = None  # already [-1, 1]: skip the map (cheetah, walker, humanoid)
         self.physics_errors, self.held, self.scale = 0, None, None
         self._restart_clock(seed)
 
@@ -307,6 +360,8 @@ class DriftingBody(gym.Env):
 
     def step(self, action):
         self.global_step += self.held is None  # an evaluation env (held) has no drift clock
+        if self._action_scale is not None:
+            action = self._action_offset + self._action_scale * action
         try:
             timestep = self.dm_env.step(action)
         except _PhysicsError as error:
@@ -332,6 +387,28 @@ class DriftingBody(gym.Env):
         """The current drift value: the mass scale of the running block of episodes."""
         return {"drift": self.scale if self.held is None else self.held}
 
+    def state_dict(self):
+        """Everything later reset() / step() outcomes depend on, as plain python / numpy objects. Valid between
+        an episode's end and the next reset (or right after construction): the loaded env continues with reset()."""
+        return {"env": f"{self.domain}-{self.task_name}", "drift": copy.deepcopy(self.drift),
+                "global_step": self.global_step, "episode": self.episode, "scale": self.scale, "held": self.held,
+                "physics_errors": self.physics_errors, "task_random": self.dm_env.task._random.get_state(),
+                "np_random": _rng_state(self.np_random), "action_space": _rng_state(self.action_space.np_random)}
+
+    def load_state_dict(self, state):
+        """Restore a `state_dict()` of an env built with the same arguments; call reset() next."""
+        if state["env"] != f"{self.domain}-{self.task_name}":
+            raise ValueError(f"state of {state['env']!r} cannot be loaded into {self.domain}-{self.task_name}")
+        self.drift = copy.deepcopy(state["drift"])  # our copy mutates as it is queried
+        self.global_step, self.episode, self.held = state["global_step"], state["episode"], state["held"]
+        self.physics_errors = state["physics_errors"]
+        self.set_scale(1.0 if state["scale"] is None else state["scale"])
+        self.scale = state["scale"]
+        self.dm_env.task._random = np.random.RandomState()
+        self.dm_env.task._random.set_state(state["task_random"])
+        self.np_random.bit_generator.state = state["np_random"]
+        self.action_space.np_random.bit_generator.state = state["action_space"]
+
     def close(self):
         self.dm_env.close()
 
@@ -348,10 +425,11 @@ def _make_mass_env(env_id, drift, severity, seed, a_max=0.8, episodes_per_change
 
 
 # ----------------------------------------------------------------------------------------------------------
-# Slippery 3D four rooms (SPEC section 3)
+# Slippery 3D four rooms (Appendices E.1, F.1)
 # ----------------------------------------------------------------------------------------------------------
 def _fourrooms_class():
     """Defined on first use so that importing envs.py does not open an OpenGL context."""
+    headless_default("PYGLET_HEADLESS", "true")
     try:
         from miniworld.entity import Box
         from miniworld.miniworld import MiniWorldEnv
@@ -365,7 +443,9 @@ def _fourrooms_class():
         executed action is a uniformly random *different* one (`info["executed_action"]`); the agent keeps
         the action it chose. The env owns the task schedule: `tasks[k]` runs for global steps
         [k * steps_per_task, (k + 1) * steps_per_task); the episode running at a switch is truncated there,
-        so a reward never flips inside an episode. `info["task"]` is the task of the running episode."""
+        so a reward never flips inside an episode. `info["task"]` is the task of the running episode.
+        "move back" (action 3) is the authors' action: turn 180 degrees, then one forward step (blocked by a
+        wall: turned only), in one env step; Miniworld's own move_back steps backwards facing forward."""
 
         ACTION_NAMES = ("turn_left", "turn_right", "move_forward", "move_back")
 
@@ -385,8 +465,13 @@ def _fourrooms_class():
             params = DEFAULT_PARAMS.no_random()
             params.set("forward_step", 0.27)
             params.set("turn_step", 90)
-            MiniWorldEnv.__init__(self, max_episode_steps=max_episode_steps, obs_width=obs_size,
-                                  obs_height=obs_size, params=params, domain_rand=False)
+            printed = io.StringIO()
+            with contextlib.redirect_stdout(printed):  # its frame buffers print "Falling back to num_samples=4"
+                MiniWorldEnv.__init__(self, max_episode_steps=max_episode_steps, obs_width=obs_size,
+                                      obs_height=obs_size, params=params, domain_rand=False)
+            for line in printed.getvalue().splitlines():  # anything else it printed still reaches the user
+                if not line.startswith("Falling back to num_samples="):
+                    print(line)
             self.action_space = gym.spaces.Discrete(len(self.ACTION_NAMES))
             self.reset(seed=seed)  # MiniWorldEnv.__init__ reset with an unseeded generator: seed it
 
@@ -423,7 +508,11 @@ def _fourrooms_class():
             self.slip_p = self.held if self.held is not None else self.drift.value(self.global_step)
             slip, other = self.slip_rng.random(), int(self.slip_rng.integers(len(self.ACTION_NAMES) - 1))
             executed = (other + (other >= action)) if slip < self.slip_p else action  # a different action
-            obs, reward, terminated, truncated, info = super().step(executed)
+            if executed == 3:  # the authors' move back: turn 180 degrees, then Miniworld's forward step
+                self.turn_agent(2 * self.params.sample(None, "turn_step"))  # no domain randomisation: 2 x 90
+                obs, reward, terminated, truncated, info = super().step(self.actions.move_forward)
+            else:
+                obs, reward, terminated, truncated, info = super().step(executed)
             if self.near(self.green) or self.near(self.yellow):
                 reward, terminated = (1.0 if self.near(self.green) == (self.task == 1) else -1.0), True
             if self.held is None:
@@ -449,6 +538,25 @@ def _fourrooms_class():
             if self.held is not None:
                 return {"drift": self.held, "task": self.task}
             return {"drift": self.drift.value(self.global_step), "task": self.scheduled_task()}
+
+        def state_dict(self):
+            """Everything later reset() / step() outcomes depend on, as plain python / numpy objects. Valid
+            between an episode's end and the next reset (or right after construction): continue with reset()."""
+            return {"env": FOURROOMS, "drift": copy.deepcopy(self.drift), "global_step": self.global_step,
+                    "task": self.task, "slip_p": self.slip_p, "held": self.held, "held_task": self.held_task,
+                    "slip_rng": _rng_state(self.slip_rng), "np_random": _rng_state(self.np_random),
+                    "action_space": _rng_state(self.action_space.np_random)}
+
+        def load_state_dict(self, state):
+            """Restore a `state_dict()` of an env built with the same arguments; call reset() next."""
+            if state["env"] != FOURROOMS:
+                raise ValueError(f"state of {state['env']!r} cannot be loaded into {FOURROOMS}")
+            self.drift = copy.deepcopy(state["drift"])  # our copy mutates as it is queried
+            self.global_step, self.task, self.slip_p = state["global_step"], state["task"], state["slip_p"]
+            self.held, self.held_task = state["held"], state["held_task"]
+            self.slip_rng.bit_generator.state = state["slip_rng"]
+            self.np_random.bit_generator.state = state["np_random"]
+            self.action_space.np_random.bit_generator.state = state["action_space"]
 
     return SlipperyFourRooms
 
@@ -485,16 +593,19 @@ def env_ids():
 
 
 def check_env_id(env_id):
-    """Raise ValueError (listing the valid ids) unless make_env knows env_id."""
+    """Raise ValueError (naming the short ids and a close match, if any) unless make_env knows env_id."""
     if env_id in BODIES or env_id == FOURROOMS:
         return
     if isinstance(env_id, str) and "-" in env_id and tuple(env_id.split("-", 1)) in _suite().ALL_TASKS:
         return
-    raise ValueError(f"unknown env id {env_id!r}; valid: {', '.join(env_ids())}")
+    close = difflib.get_close_matches(str(env_id), env_ids(), n=1)
+    hint = f"; did you mean {close[0]!r}?" if close else ""
+    raise ValueError(f"unknown env id {env_id!r}; valid: {', '.join(BODIES)}, {FOURROOMS}, "
+                     f"or any dm_control domain-task (e.g. walker-walk){hint}")
 
 
 def make_env(env_id, drift="periodic", severity="severe", seed=0, **overrides):
-    """A drifting env. env_id: `cheetah`, `walker`, `quadruped`, `humanoid` (SPEC section 2 tasks), any
+    """A drifting env. env_id: `cheetah`, `walker`, `quadruped`, `humanoid` (their suite tasks: `BODIES`), any
     dm_control `domain-task`, or `fourrooms`. Overrides: drift `period`, `phase`, `noise_std`, `ou_theta`,
     `ou_sigma`, `ou_mu` (those the drift kind uses); bodies `a_max`, `episodes_per_change`; four rooms
     `max_slip`, `task` (one fixed task) or `tasks` + `steps_per_task`, `max_episode_steps`, `obs_size`."""

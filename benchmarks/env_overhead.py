@@ -14,9 +14,13 @@ import sys
 import time
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
-import envs  # noqa: E402  (sets the headless defaults first)
+import envs  # noqa: E402
 
 import numpy as np  # noqa: E402
+
+# the raw simulators are imported here before any of our envs: give them the same headless defaults
+envs.headless_default("MUJOCO_GL", "egl")
+envs.headless_default("PYGLET_HEADLESS", "true")
 
 
 def run_block(step, reset, actions):

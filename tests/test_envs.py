@@ -1,5 +1,6 @@
-"""envs.py: drift processes, drifting-mass bodies, slippery four rooms (SPEC sections 1-3)."""
+"""envs.py: drift processes, drifting-mass bodies, slippery four rooms (paper Appendices E-F; docs/envs.md)."""
 
+import io
 import math
 import os
 import subprocess
@@ -8,9 +9,11 @@ import warnings
 
 import numpy as np
 import pytest
+import torch
 from gymnasium.utils.env_checker import check_env
 
 import envs
+from util import ROOT, user_env
 
 KINDS = ("periodic", "nonperiodic", "ou")
 FAST = {"periodic": dict(period=5000), "nonperiodic": dict(period=5000), "ou": dict(theta=1e-3, sigma=3e-2)}
@@ -128,6 +131,7 @@ def test_suite_task_mapping():
     assert obs.dtype == np.float32 and obs.shape == env.observation_space.shape and info["drift"] == 1.0
 
 
+@pytest.mark.slow
 def test_mass_never_compounds_and_changes_only_every_10_episodes(body):
     from dm_control import suite
 
@@ -162,6 +166,7 @@ def test_mass_scale_follows_the_drift_at_the_block_start(body):
             assert info["drift"] == reference.value(100 * episode)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("scale", [0.2, 1.8])
 def test_extremes_of_the_severe_range_simulate_a_full_episode(body, scale):
     body.hold(scale)
@@ -185,6 +190,24 @@ def test_check_env_passes_for_every_body(body):
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")  # unbounded Box observations, like every dm_control task
         check_env(body, skip_render_check=True)
+
+
+def test_actions_in_minus_one_one_reach_each_actuators_limits(body):
+    spec = body.dm_env.action_spec()
+    low, high = np.broadcast_to(spec.minimum, spec.shape), np.broadcast_to(spec.maximum, spec.shape)
+    assert (body.action_space.low == -1).all() and (body.action_space.high == 1).all()
+    ctrl = body.unwrapped.physics.data.ctrl
+    body.reset(seed=0)
+    for action, limit in ((-1.0, low), (1.0, high)):
+        body.step(np.full(body.action_space.shape, action, np.float32))
+        np.testing.assert_allclose(ctrl, limit, rtol=1e-12, atol=1e-15)
+    action = np.random.default_rng(0).uniform(-1, 1, body.action_space.shape).astype(np.float32)
+    body.step(action)
+    np.testing.assert_allclose(ctrl, low + (action + 1) * (high - low) / 2, rtol=1e-6, atol=1e-7)  # linear
+    if body.domain == "quadruped":
+        assert (high - low != 2).any()  # the body whose actuators are not [-1, 1]
+    else:
+        np.testing.assert_array_equal(ctrl, action)  # cheetah, walker, humanoid: passed on unchanged
 
 
 def test_physics_error_truncates_instead_of_crashing(monkeypatch):
@@ -312,7 +335,7 @@ def test_slip_probability_one_always_replaces_zero_never(rooms, slip):
 
 
 def test_slip_rate_follows_the_drifting_probability():
-    env = envs.make_env("fourrooms", drift="none", seed=0)
+    env = envs.make_env("fourrooms", drift="none", seed=0, obs_size=16)
     env.drift = envs.make_drift("none", 0.0, 0.45, seed=0, value=0.3)
     env.reset(seed=None)
     slips = [env.step(0)[4]["executed_action"] != 0 for _ in range(1500)]
@@ -320,6 +343,7 @@ def test_slip_rate_follows_the_drifting_probability():
     env.close()
 
 
+@pytest.mark.slow
 def test_truncation_at_4000_steps(rooms):
     rooms.hold(0.0, task=1)
     try:
@@ -372,11 +396,150 @@ def test_fourrooms_check_env_and_seeded_determinism(rooms):
     other.close()
 
 
+def place(env, pos, heading):
+    env.agent.pos, env.agent.dir = np.array(pos, dtype=float), heading
+
+
+@pytest.mark.parametrize("slip", [0.0, 1.0])
+def test_move_back_turns_around_then_steps_forward(rooms, slip):
+    """The authors' move back (also when a slip executes it): one env step that turns 180 degrees and then
+    steps forward, not Miniworld's step backwards facing forward; blocked by a wall, it only turns."""
+    rooms.hold(slip, task=1)
+    try:
+        rooms.reset(seed=0)
+        for start, blocked in (([4.0, 0.0, 6.0], False), ([1.0 + rooms.agent.radius + 0.05, 0.0, 6.0], True)):
+            for _ in range(100):  # with slip 1, step until a slip executes move back
+                place(rooms, start, 0.0)  # facing east (+x); the west wall is behind at x = 1
+                count = rooms.step_count
+                obs, *_, info = rooms.step(3 if slip == 0.0 else 0)
+                if info["executed_action"] == 3:
+                    break
+            assert rooms.step_count == count + 1
+            assert math.cos(rooms.agent.dir) == pytest.approx(-1.0) and rooms.agent.dir_vec[0] == pytest.approx(-1.0)
+            expected = np.array(start) + (0.0 if blocked else 0.27) * np.array([-1.0, 0.0, 0.0])
+            np.testing.assert_allclose(rooms.agent.pos, expected, atol=1e-12)
+            np.testing.assert_array_equal(obs, rooms.render_obs())  # the frame seen after the move
+    finally:
+        rooms.release()
+
+
+def test_match_drift_holds_fourrooms_at_the_training_slip_and_task_without_touching_its_draws():
+    kw = dict(drift="ou", ou_theta=1e-2, ou_sigma=0.02, tasks=(1, 2), steps_per_task=60, max_episode_steps=25,
+              obs_size=16)
+    train, twin = (envs.make_env("fourrooms", seed=0, **kw) for _ in range(2))
+    evaluation = envs.make_env("fourrooms", seed=100, drift="periodic", max_episode_steps=25, obs_size=16)
+    actions = np.random.default_rng(0).integers(0, 4, 200)
+
+    def run(env, actions):
+        out = []
+        for action in actions:
+            *_, reward, terminated, truncated, info = env.step(action)
+            out.append((info["executed_action"], info["drift"], info["task"], reward))
+            if terminated or truncated:
+                env.reset()
+        return out
+
+    for env in (train, twin):
+        env.reset(seed=0)
+    assert run(train, actions[:100]) == run(twin, actions[:100])
+    clock = (train.global_step, train.task, train.slip_rng.bit_generator.state)
+    state = envs.match_drift(evaluation, train)
+    assert state["task"] == 2 and evaluation.scheduled_task() == 1  # training is in its second segment
+    for _ in range(2):
+        _, info = evaluation.reset()
+        assert info["task"] == 2
+        for _ in range(30):
+            *_, terminated, truncated, step_info = evaluation.step(0)
+            assert (step_info["drift"], step_info["task"]) == (state["drift"], 2)
+            if terminated or truncated:
+                break
+    assert evaluation.global_step == 0  # a held env has no clock of its own
+    assert (train.global_step, train.task, train.slip_rng.bit_generator.state) == clock
+    rest_train, rest_twin = run(train, actions[100:]), run(twin, actions[100:])
+    assert rest_train == rest_twin  # the training env's draws did not change
+    assert rest_train[0][1] == state["drift"] and 0 < state["drift"] < 0.45  # held at the next step's slip p
+    for env in (train, twin, evaluation):
+        env.close()
+
+
+# ---------------------------------------------------------------------------------------------------------
+# checkpoints: state_dict / load_state_dict at an episode boundary
+# ---------------------------------------------------------------------------------------------------------
+def roll(env, episodes):
+    """Random-action episodes from env.action_space.sample(), then the reset that starts the next one."""
+    record = []
+    for _ in range(episodes):
+        obs, info = env.reset()
+        record.append((obs, info["drift"]))
+        done = False
+        while not done:
+            action = env.action_space.sample()
+            obs, reward, terminated, truncated, info = env.step(action)
+            done = terminated or truncated
+            record.append((action, obs, reward, done, info["drift"], info.get("task"), info.get("executed_action")))
+    return record
+
+
+def assert_same(a, b):
+    assert len(a) == len(b)
+    for x, y in zip(a, b):
+        for u, v in zip(x, y):
+            np.testing.assert_array_equal(u, v)
+
+
+def through_torch_save(state):
+    buffer = io.BytesIO()
+    torch.save(state, buffer)  # the way a checkpoint stores it
+    buffer.seek(0)
+    return torch.load(buffer, weights_only=False)
+
+
+def test_body_state_dict_continues_identically():
+    make = lambda seed: envs.make_env("cheetah", drift="ou", seed=seed, ou_theta=1e-3, ou_sigma=0.05,
+                                      episodes_per_change=2)
+    a, b = make(0), make(5)
+    a.reset(seed=1)
+    a.action_space.seed(2)
+    roll(a, 2)  # two 1000-step episodes: a new mass scale at the next reset
+    state = through_torch_save(a.state_dict())
+    b.reset(seed=9)
+    for _ in range(10):
+        b.step(b.action_space.sample())  # b has its own history; loading replaces all of it
+    b.load_state_dict(state)
+    one, other = roll(a, 2), roll(b, 2)
+    assert_same(one, other)
+    assert len({step[4] for step in one if len(step) == 7}) == 2  # a new mass scale came with the second episode
+    np.testing.assert_array_equal(a.physics.model.body_mass, b.physics.model.body_mass)
+    assert (a.global_step, a.episode, a.scale) == (b.global_step, b.episode, b.scale)
+    with pytest.raises(ValueError, match="cannot be loaded"):
+        envs.make_env("walker-walk").load_state_dict(state)
+
+
+@pytest.mark.parametrize("when", ["after episodes", "after construction"])
+def test_fourrooms_state_dict_continues_identically(when):
+    make = lambda seed: envs.make_env("fourrooms", drift="periodic", seed=seed, period=60, tasks=(1, 2),
+                                      steps_per_task=50, max_episode_steps=20, obs_size=16)
+    a, b = make(0), make(5)
+    if when == "after episodes":
+        a.reset(seed=1)
+        a.action_space.seed(2)
+        roll(a, 3)
+        b.reset(seed=4)
+        b.step(0)
+    state = through_torch_save(a.state_dict())
+    b.load_state_dict(state)
+    one, other = roll(a, 5), roll(b, 5)
+    assert_same(one, other)
+    assert len({step[4] for step in one if len(step) == 7}) > 10  # the slip probability moves
+    a.close()
+    b.close()
+
+
 # ---------------------------------------------------------------------------------------------------------
 # bad input and headless defaults
 # ---------------------------------------------------------------------------------------------------------
 def test_bad_input_is_refused_with_the_valid_choices():
-    with pytest.raises(ValueError, match="valid: cheetah, walker, quadruped, humanoid, fourrooms, acrobot-swingup"):
+    with pytest.raises(ValueError, match="valid: cheetah, walker, quadruped, humanoid, fourrooms, or any dm_control"):
         envs.make_env("halfcheetah")
     with pytest.raises(ValueError, match="valid: periodic, nonperiodic, ou, none"):
         envs.make_env("cheetah", drift="sine")
@@ -398,18 +561,61 @@ def test_severity_ranges():
         assert (body.low, body.high) == pytest.approx((1 - 0.8 * fraction, 1 + 0.8 * fraction))
 
 
+@pytest.mark.parametrize("env_id, suggestion", [("cheetahh", "cheetah"), ("walker-wlak", "walker-walk"),
+                                                 ("four-rooms", "fourrooms"), ("zzz", None)])
+def test_unknown_env_id_names_the_short_ids_and_a_close_match(env_id, suggestion):
+    with pytest.raises(ValueError) as error:
+        envs.check_env_id(env_id)
+    message = str(error.value)
+    assert "cheetah, walker, quadruped, humanoid, fourrooms, or any dm_control domain-task" in message
+    assert message.endswith(f"did you mean {suggestion!r}?") if suggestion else "did you mean" not in message
+    assert "acrobot-swingup" not in message and len(message) < 200  # not the 60 suite ids
+
+
+@pytest.mark.parametrize("env_id", [*BODY_IDS, "fourrooms"])
+def test_creating_an_env_prints_no_library_noise(env_id, capfd, caplog, recwarn):
+    env = envs.make_env(env_id, **({"obs_size": 16} if env_id == "fourrooms" else {}))
+    env.reset(seed=0)
+    env.close()
+    out, err = capfd.readouterr()
+    said = out + err + caplog.text + " ".join(str(w.message) for w in recwarn)
+    assert "settotalmass" not in said and "Falling back to num_samples" not in said
+
+
+def test_headless_default_respects_the_user_and_a_display(monkeypatch):
+    for name in ("DISPLAY", "WAYLAND_DISPLAY", "MUJOCO_GL"):
+        monkeypatch.delenv(name, raising=False)
+    envs.headless_default("MUJOCO_GL", "egl")
+    assert os.environ["MUJOCO_GL"] == "egl"
+    monkeypatch.setenv("MUJOCO_GL", "osmesa")  # the user's own choice wins
+    envs.headless_default("MUJOCO_GL", "egl")
+    assert os.environ["MUJOCO_GL"] == "osmesa"
+    monkeypatch.delenv("MUJOCO_GL")
+    monkeypatch.setenv("DISPLAY", ":0")  # a real display: leave the backend to the libraries
+    envs.headless_default("MUJOCO_GL", "egl")
+    assert "MUJOCO_GL" not in os.environ
+
+
 def run_python(code, **env_vars):
-    env = {k: v for k, v in os.environ.items() if k not in ("DISPLAY", "WAYLAND_DISPLAY", "MUJOCO_GL",
+    """stdout words of `python -c code` in a user's shell without a display or rendering settings."""
+    env = {k: v for k, v in user_env().items() if k not in ("DISPLAY", "WAYLAND_DISPLAY", "MUJOCO_GL",
                                                              "PYGLET_HEADLESS")}
     env.update(env_vars)
-    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-    return subprocess.run([sys.executable, "-c", code], cwd=root, env=env, capture_output=True, text=True,
+    return subprocess.run([sys.executable, "-c", code], cwd=ROOT, env=env, capture_output=True, text=True,
                           check=True).stdout.split()
 
 
-def test_headless_defaults_are_set_unless_the_user_chose():
-    show = "import envs, os; print(os.environ['MUJOCO_GL'], os.environ['PYGLET_HEADLESS'])"
-    assert run_python(show) == ["egl", "true"]
-    assert run_python(show, MUJOCO_GL="osmesa") == ["osmesa", "true"]
-    assert run_python("import envs, os; print(os.environ.get('MUJOCO_GL', 'unset'))", DISPLAY=":0") == ["unset"]
-    assert run_python("import pyglet, envs; print(pyglet.options['headless'])") == ["True"]
+@pytest.mark.slow
+def test_import_changes_nothing_and_headless_defaults_come_with_the_first_env():
+    unchanged = ("import os, sys; before = dict(os.environ); import envs; print(dict(os.environ) == before, "
+                 "any(m in sys.modules for m in ('dm_control', 'miniworld', 'pyglet')))")
+    assert run_python(unchanged) == ["True", "False"]
+    show = "import os; print(os.environ.get('MUJOCO_GL', 'unset'), os.environ.get('PYGLET_HEADLESS', 'unset'))"
+    body, rooms = f"import envs; envs.make_env('cheetah'); {show}", f"import envs; envs.make_env('fourrooms'); {show}"
+    assert run_python(body) == ["egl", "unset"]  # each library gets its own default, right before its import
+    assert run_python(rooms) == ["unset", "true"]
+    assert run_python(body, MUJOCO_GL="disabled") == ["disabled", "unset"]  # a user's own setting wins
+    display = f"import envs; envs.headless_default('MUJOCO_GL', 'egl'); {show}"
+    assert run_python(display, DISPLAY=":0") == ["unset", "unset"]  # so does a real display
+    assert run_python("import pyglet, envs; envs.make_env('fourrooms', obs_size=16); "
+                      "print(pyglet.options['headless'])") == ["True"]  # pyglet imported first still renders headless
