@@ -9,6 +9,8 @@ ratio wrapped / raw of the summed times is printed. Target: >= 0.9 for every bod
 """
 
 import argparse
+import contextlib
+import io
 import os
 import sys
 import time
@@ -54,7 +56,8 @@ def wrapped(env_id, seed):
 def raw_fourrooms(seed):
     from miniworld.envs.fourrooms import FourRooms
 
-    env = FourRooms(obs_width=84, obs_height=84)
+    with contextlib.redirect_stdout(io.StringIO()):  # its "Falling back to num_samples=4", as envs.py does
+        env = FourRooms(obs_width=84, obs_height=84)
     env.reset(seed=seed)
 
     def step(a):
