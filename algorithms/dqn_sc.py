@@ -1,31 +1,38 @@
-"""Double DQN with synaptic consolidation of the whole Q network (DQN+SC) on slippery 3D four rooms.
+"""Double DQN + synaptic consolidation of the Q network (the paper's "DQN + SC") on slippery 3D four rooms.
 
-The DQN base of the paper's four-rooms experiments (Section 5, "Stability as the Bottleneck"; SPEC sections 3
-and 7): double Q-learning (van Hasselt et al. 2016) with n-step returns on egocentric 84x84 RGB pixels, over the
-task schedule T1, T2, T1, T2 (5M env steps each; task 2 reverses the rewards of task 1). The env owns the
-schedule and the drift; this script only reads info["task"] and info["drift"].
+Synaptic consolidation (paper Section 4, Eqs. 12-14; docs/consolidation.md): every parameter of the Q
+network is the first of a chain of K variables; `consolidation.step()` runs right after each Adam step.
+Acting and the target network use the live (u_1) parameters. Everything else is dqn.py:
+
+The DQN base of the paper's four-rooms experiments (Section 5, "Stability as the Bottleneck"; Appendix
+"Experimental details: 3D Slippery Four Rooms Environment"): double Q-learning (van Hasselt et al. 2016) with
+n-step returns on egocentric 84x84 RGB pixels, over the task schedule T1, T2, T1, T2 (5M env steps each; task 2
+reverses the rewards of task 1). The env owns the schedule and the drift; this script reads info["drift"] and
+info["task"]. Details, metrics and deviations: docs/fourrooms.md.
 
     Q target: y = sum_{j<k} gamma^j r_{t+j+1} + gamma^k Q_target(s_{t+k}, argmax_a Q(s_{t+k}, a)),
-    k = min(n, steps to the episode end); no bootstrap when the episode terminated within the k steps.
-After each Adam step on the Q network, one consolidation step (paper Eqs. 12-14, SPEC section 5) moves every
-parameter along a chain of K slower hidden copies (Benna & Fusi 2016); acting and targets use u_1 only.
+    k = min(n, steps to the episode end); no bootstrap when the episode terminated within the k steps;
+    loss 0.5 (y - Q(s_t, a_t))^2 (the 0.5 (.)^2 of paper Eq. 6).
 
-Run (paper scale, 20M steps: needs a GPU and days):
-    python algorithms/dqn_sc.py --drift periodic --severity severe --seed 1
-CPU check (~15 s on a 2-core CPU, mostly start-up; at 84x84 one update costs ~1 s on such a CPU):
-    python algorithms/dqn_sc.py --total-timesteps 400 --steps-per-task 200 --learning-starts 50 \
-        --train-frequency 2 --batch-size 8 --buffer-size 1000 --eval-frequency 200 --eval-steps 50 --obs-size 16
+    python algorithms/dqn_sc.py --drift periodic --severity severe --seed 1  # paper scale, 20M steps: a GPU, days
+    python algorithms/dqn_sc.py --total-timesteps 400 --steps-per-task 200 --learning-starts 50 --train-frequency 2 \
+        --batch-size 8 --buffer-size 1000 --eval-frequency 200 --eval-steps 50 --obs-size 16  # CPU, ~15 s
+    python algorithms/dqn_sc.py --resume runs/<run folder>  # continue an interrupted run from its checkpoint
 """
 import copy
 import dataclasses
+import importlib.util
 import json
+import math
 import os
 import random
+import signal
 import sys
 import time
+from collections import deque
 from dataclasses import dataclass
 from pathlib import Path
-from typing import NamedTuple, Optional
+from typing import Literal, NamedTuple, Optional
 
 import numpy as np
 import torch
@@ -46,23 +53,34 @@ class Args:
     seed: int = 1
     """seed of the experiment (torch, numpy, random, the env's drift and slips; eval env: seed + 100)"""
     torch_deterministic: bool = True
-    """if toggled, `torch.backends.cudnn.deterministic=True`"""
+    """if toggled, deterministic torch algorithms (`torch.use_deterministic_algorithms`, cudnn, cuBLAS workspace)"""
     cuda: bool = True
     """if toggled, cuda will be enabled when available"""
+    track: bool = False
+    """if toggled, this experiment will be tracked with Weights and Biases (needs `pip install wandb`)"""
+    wandb_project_name: str = "fast-slow-sf"
+    """the wandb's project name"""
+    wandb_entity: Optional[str] = None
+    """the entity (team) of wandb's project"""
     save_model: bool = False
-    """whether to save the model state dicts into `{runs_dir}/{run_name}/{exp_name}.pt`"""
+    """whether to save the live parameters into `{runs_dir}/{run_name}/{exp_name}.pt` at the end"""
     runs_dir: str = "runs"
-    """folder that receives `{run_name}/` (TensorBoard events, summary.json, saved model)"""
+    """folder that receives `{run_name}/` (TensorBoard events, summary.json, checkpoint, saved model)"""
     progress: bool = True
     """print a progress line to stderr about every 10 seconds"""
+    checkpoint_frequency: int = 1_000_000
+    """env steps between checkpoints (written at the first episode end after each multiple; 0: none)"""
+    resume: Optional[str] = None
+    """a run folder to continue from its checkpoint.pt, with that run's saved arguments"""
 
-    # Environment (SPEC section 3)
+    # Environment (paper Appendix "Environments: Slippery 3D Four Rooms", table "3D Slippery Four Rooms
+    # Environment Specific Parameters"; docs/envs.md)
     env_id: str = "fourrooms"
     """the environment id: only `fourrooms` (slippery 3D four rooms) for this script"""
-    drift: str = "periodic"
-    """drift process of the slip probability: periodic, nonperiodic, ou or none"""
-    severity: str = "severe"
-    """drift amplitude: mild, moderate or severe (25 / 50 / 100 % of max_slip)"""
+    drift: Literal["periodic", "nonperiodic", "ou", "none"] = "periodic"
+    """drift process of the slip probability"""
+    severity: Literal["mild", "moderate", "severe"] = "severe"
+    """drift amplitude: 25 / 50 / 100 % of max_slip"""
     tasks: tuple[int, ...] = (1, 2, 1, 2)
     """the task schedule (1: green +1 / yellow -1, 2: reversed); e.g. `--tasks 1` for task 1 only"""
     steps_per_task: int = 5_000_000
@@ -74,7 +92,7 @@ class Args:
     max_episode_steps: int = 4000
     """episodes truncate after this many steps"""
 
-    # Algorithm (SPEC section 7)
+    # Algorithm (paper table "3D Slippery Four Rooms Environment Specific Parameters"; docs/fourrooms.md)
     total_timesteps: Optional[int] = None
     """total env steps of the run; None: len(tasks) * steps_per_task"""
     learning_rate: float = 1e-4
@@ -101,10 +119,22 @@ class Args:
     """env steps between gradient updates"""
     feature_dim: int = 128
     """width of the encoder's output layer, rep = ReLU(Linear(feature_dim))"""
-    hidden_dims: tuple[int, ...] = (256, 256)
-    """hidden layers of the Q head on top of the encoder (SPEC section 7; the authors' code: 256)"""
+    hidden_dim: int = 256
+    """width of the hidden layers of the Q head"""
+    hidden_layers: int = 2
+    """number of hidden_dim-wide layers of the Q head after the encoder (the authors' code: 1)"""
 
-    # Evaluation (SPEC section 3)
+    # Synaptic consolidation (paper Section 4, table "Simple SF with Synaptic Consolidation Hyperparameters")
+    num_consolidation_variables: int = 9
+    """K, the number of variables u_1..u_K of each consolidated parameter (u_1 is the live parameter)"""
+    g12: float = 0.125
+    """flow g_12 between u_1 and u_2; g_{k,k+1} = g12 * 2^-(k-1)"""
+    c1: float = 2.0
+    """capacity C_1 of u_1; C_k = c1 * 2^(k-1)"""
+    consolidation_lr: float = 1.0
+    """consolidation learning rate (scales every Euler step eta_k = lr / C_k; plain SGD-like, never Adam)"""
+
+    # Evaluation (docs/fourrooms.md, "Metrics")
     eval_frequency: int = 100_000
     """env steps between evaluations (one more at the end of training)"""
     eval_steps: int = 20_000
@@ -112,49 +142,49 @@ class Args:
     eval_epsilon: float = 0.1
     """epsilon of the evaluation policy"""
     good_episode_length: int = 1000
-    """steps_to_threshold: first evaluation of a segment with mean episode length below this"""
-
-    # Synaptic consolidation (SPEC section 5, paper table "Simple SF with SC")
-    num_consolidation_variables: int = 9
-    """K, the number of consolidation variables u_1..u_K (u_1 is the live Q network)"""
-    g12: float = 0.125
-    """flow strength g_12 between u_1 and u_2 (g_{k,k+1} = g12 2^-(k-1))"""
-    c1: float = 2.0
-    """capacity C_1 of u_1 (C_k = c1 2^(k-1))"""
-    consolidation_lr: float = 1.0
-    """learning rate of the consolidation (Euler) step, eta_k = consolidation_lr / C_k"""
+    """steps_to_threshold: first evaluation of a segment with mean episode length below this (and return > 0)"""
 
 
 def validate(args):
-    """Refuse bad input before any work (ValueError with the valid choices)."""
+    """Refuse bad input before any work (ValueError saying what is wrong)."""
     envs.check_env_id(args.env_id)
     if args.env_id != envs.FOURROOMS:
         raise ValueError(f"this script runs slippery four rooms only (--env-id {envs.FOURROOMS}), got {args.env_id!r}")
-    if args.drift not in envs.DRIFTS:
-        raise ValueError(f"unknown drift {args.drift!r}; valid: {', '.join(envs.DRIFTS)}")
-    if args.severity not in envs.SEVERITIES:
-        raise ValueError(f"unknown severity {args.severity!r}; valid: {', '.join(envs.SEVERITIES)}")
     if not args.tasks or any(task not in (1, 2) for task in args.tasks):
         raise ValueError(f"--tasks must be a non-empty sequence of 1 and 2, got {args.tasks}")
-    positive = ("steps_per_task", "buffer_size", "n_step", "target_network_frequency", "batch_size",
-                "exploration_steps", "train_frequency", "feature_dim", "eval_frequency", "eval_steps",
-                "max_episode_steps", "good_episode_length", "learning_rate", "g12", "c1", "consolidation_lr")
-    for name in positive + ("total_timesteps",):
+    positive = ["total_timesteps", "steps_per_task", "buffer_size", "n_step", "target_network_frequency", "batch_size",
+                "exploration_steps", "train_frequency", "feature_dim", "hidden_dim", "eval_frequency", "eval_steps",
+                "max_episode_steps", "good_episode_length", "learning_rate"]
+    positive += ["g12", "c1", "consolidation_lr"]
+    if args.num_consolidation_variables < 2:
+        raise ValueError(f"--num-consolidation-variables must be >= 2, got {args.num_consolidation_variables}")
+    for name in positive:
         if not getattr(args, name) > 0:
             raise ValueError(f"--{name.replace('_', '-')} must be > 0, got {getattr(args, name)}")
+    for name in ["hidden_layers", "checkpoint_frequency"]:
+        if not getattr(args, name) >= 0:
+            raise ValueError(f"--{name.replace('_', '-')} must be >= 0, got {getattr(args, name)}")
     if not args.n_step <= args.learning_starts < args.total_timesteps:  # n steps: a first complete window
         raise ValueError(f"--learning-starts ({args.learning_starts}) must be in [n_step ({args.n_step}), "
                          f"--total-timesteps ({args.total_timesteps}))")
     if args.buffer_size < args.n_step + 2:
         raise ValueError(f"--buffer-size must be >= n_step + 2 = {args.n_step + 2}, got {args.buffer_size}")
+    if args.batch_size > args.buffer_size:
+        raise ValueError(f"--batch-size ({args.batch_size}) must be <= --buffer-size ({args.buffer_size})")
     if not 0 < args.gamma <= 1:
         raise ValueError(f"--gamma must be in (0, 1], got {args.gamma}")
     if not 0 <= args.end_e <= args.start_e <= 1 or not 0 <= args.eval_epsilon <= 1:
         raise ValueError("epsilons must satisfy 0 <= end_e <= start_e <= 1 and 0 <= eval_epsilon <= 1")
-    if not 0 <= args.max_slip <= 1 or args.obs_size < 8 or any(h < 1 for h in args.hidden_dims):
-        raise ValueError("--max-slip must be in [0, 1], --obs-size >= 8 and every hidden dim >= 1")
-    if args.num_consolidation_variables < 2:
-        raise ValueError(f"--num-consolidation-variables must be >= 2, got {args.num_consolidation_variables}")
+    if not 0 <= args.max_slip <= 1 or args.obs_size < 8:
+        raise ValueError("--max-slip must be in [0, 1] and --obs-size >= 8")
+    if args.track and importlib.util.find_spec("wandb") is None:
+        raise ValueError("--track needs Weights and Biases: pip install wandb")
+
+
+def fail(message):
+    """Bad input: one line and exit status 2, before any work (no run folder, no traceback)."""
+    print(f"error: {message}", file=sys.stderr)
+    sys.exit(2)
 
 
 # ----------------------------------------------------------------------------------------------------------
@@ -177,6 +207,8 @@ class ReplayBuffer:
     after it. `capacity` counts slots: the memory holds capacity minus (episode ends in it) transitions.
     A slot can be sampled once its k-step window (k = n, fewer where the episode ends first) is written;
     slots are overwritten oldest first, so a window is never half old, half new."""
+
+    ARRAYS = ("frames", "actions", "rewards", "acted", "terminated", "ended", "written")
 
     def __init__(self, capacity, obs_shape, n_step, gamma, rng):
         if capacity < n_step + 2:
@@ -248,13 +280,32 @@ class ReplayBuffer:
         return Batch(self.frames[idx], self.actions[idx], self.rewards[idx], self.frames[(idx + 1) % self.capacity],
                      returns, self.frames[(idx + k) % self.capacity], discounts)
 
+    def state_dict(self):
+        """The filled slots (as tensors sharing the arrays' memory: torch.save writes them without a copy, so
+        save before the next add), the counters and the sampler's RNG."""
+        size = min(self.frames_written, self.capacity)
+        arrays = {name: torch.from_numpy(getattr(self, name)[:size]) for name in self.ARRAYS}
+        return {**arrays, "capacity": self.capacity, "n_step": self.n_step, "frames_written": self.frames_written,
+                "in_episode": self.in_episode, "rng": self.rng.bit_generator.state}
+
+    def load_state_dict(self, state):
+        if (state["capacity"], state["n_step"]) != (self.capacity, self.n_step):
+            raise ValueError(f"state of a memory with capacity {state['capacity']} and n_step {state['n_step']}, "
+                             f"this one has {self.capacity} and {self.n_step}")
+        size = len(state["frames"])
+        for name in self.ARRAYS:
+            getattr(self, name)[:size] = state[name].numpy()
+        self.written[size:], self.acted[size:], self.ended[size:] = -1, False, False  # never written
+        self.frames_written, self.in_episode = state["frames_written"], state["in_episode"]
+        self.rng.bit_generator.state = state["rng"]
+
 
 # ----------------------------------------------------------------------------------------------------------
 # Networks
 # ----------------------------------------------------------------------------------------------------------
 class Encoder(nn.Module):
     """4 x (32 filters, 3x3; strides 2, 1, 1, 1; padding 1 as the authors' SAME) on pixels / 255, then
-    rep = ReLU(Linear(feature_dim)) (SPEC section 4)."""
+    rep = ReLU(Linear(feature_dim)) (docs/fourrooms.md, "Implementation details")."""
 
     def __init__(self, obs_shape, feature_dim):
         super().__init__()
@@ -275,15 +326,16 @@ class Encoder(nn.Module):
 
 
 class QNetwork(nn.Module):
-    """encoder -> Linear(256) -> ReLU -> Linear(256) -> ReLU -> Linear(|A|) (SPEC section 7)."""
+    """encoder -> hidden_layers x (Linear(hidden_dim) -> ReLU) -> Linear(|A|) (docs/fourrooms.md,
+    "Implementation details")."""
 
-    def __init__(self, obs_shape, n_actions, feature_dim, hidden_dims):
+    def __init__(self, obs_shape, n_actions, feature_dim, hidden_dim, hidden_layers):
         super().__init__()
         self.encoder = Encoder(obs_shape, feature_dim)
         layers, width = [], feature_dim
-        for hidden in hidden_dims:
-            layers += [nn.Linear(width, hidden), nn.ReLU()]
-            width = hidden
+        for _ in range(hidden_layers):
+            layers += [nn.Linear(width, hidden_dim), nn.ReLU()]
+            width = hidden_dim
         self.head = nn.Sequential(*layers, nn.Linear(width, n_actions))
 
     def forward(self, x):
@@ -295,12 +347,40 @@ def linear_schedule(start_e: float, end_e: float, duration: int, t: int):
     return max(slope * t + start_e, end_e)
 
 
-def evaluate(q_values, eval_env, train_env, steps, epsilon, rng, device):
-    """Run the epsilon-greedy policy for `steps` env steps under the training env's current slip value and
-    task, held fixed (the training drift does not advance). Returns the mean return and length over the
+def td_target(data, q_network, target_network):
+    """Double Q on the n-step return: the online network picks a', the target network rates it,
+    y = R^(k) + gamma^k Q_target(s_{t+k}, argmax_a Q(s_{t+k}, a)) (gamma^k = 0 after a terminal)."""
+    with torch.no_grad():
+        next_actions = q_network(data.bootstrap_observations).argmax(1, keepdim=True)
+        target_q = target_network(data.bootstrap_observations).gather(1, next_actions).squeeze(1)
+        return data.returns + data.discounts * target_q
+
+
+def update_q(data, next_q_value, q_network, optimizer, consolidation):
+    """One Adam step on the TD loss 0.5 (y - Q(s_t, a_t))^2 (paper Eq. 6's convention, with Q in place of psi^T w)."""
+    old_val = q_network(data.observations).gather(1, data.actions[:, None]).squeeze(1)
+    loss = 0.5 * F.mse_loss(old_val, next_q_value)
+
+    optimizer.zero_grad()
+    loss.backward()
+    optimizer.step()
+    consolidation.step()  # Euler step, Eqs. 12-14, on [u_1^(t+1/2); u_2 .. u_K]: after the gradient step
+    return old_val.detach(), loss.detach()
+
+
+def segment_of(step, steps_per_task, num_segments):
+    """The task segment of the schedule that env step `step` (1-based) belongs to. An evaluation after step
+    k * steps_per_task runs the policy trained on segment k - 1 (on its task), so it belongs to segment k - 1."""
+    return min((step - 1) // steps_per_task, num_segments - 1)
+
+
+def evaluate(q_values, eval_env, train_env, task, steps, epsilon, rng, device):
+    """Run the epsilon-greedy policy for `steps` env steps on `task` under the training env's current slip
+    value, held fixed (the training drift does not advance). Returns the mean return and length over the
     episodes completed in the window (the unfinished last one is dropped; if none completed, the unfinished
-    one is reported), the number completed and the task evaluated."""
+    one is reported) and the number completed."""
     state = envs.match_drift(eval_env, train_env)
+    eval_env.get_wrapper_attr("hold")(state["drift"], task)  # at a switch: the task the policy was trained on
     obs, _ = eval_env.reset()
     returns, lengths, episode_return, episode_length = [], [], 0.0, 0
     for step in range(steps):
@@ -320,16 +400,21 @@ def evaluate(q_values, eval_env, train_env, steps, epsilon, rng, device):
     completed = len(returns)
     if completed == 0:
         returns, lengths = [episode_return], [episode_length]
-    return float(np.mean(returns)), float(np.mean(lengths)), completed, state["task"]
+    return float(np.mean(returns)), float(np.mean(lengths)), completed
 
 
-def steps_to_threshold(eval_steps, eval_lengths, eval_episodes, steps_per_task, num_segments, threshold):
-    """Per task segment: env steps from the segment start to its first evaluation whose mean episode length
-    is below `threshold` (evaluations with no completed episode do not count); None if never."""
-    result = [None] * num_segments
-    for step, length, completed in zip(eval_steps, eval_lengths, eval_episodes):
-        segment = min(step // steps_per_task, num_segments - 1)  # the env's task at that step
-        if result[segment] is None and completed > 0 and length < threshold:
+def steps_to_threshold(history, steps_per_task, num_segments, last_step, threshold, length_only=False):
+    """Per task segment that ran (up to env step `last_step`): env steps from the segment start to its first
+    evaluation with a completed episode, mean episode length below `threshold` and, unless `length_only` (the
+    paper's figure), mean return > 0 (the right box, not the wrong one); None if never. An evaluation at a
+    switch belongs to the segment before it (see segment_of)."""
+    ran = segment_of(last_step, steps_per_task, num_segments) + 1 if last_step > 0 else 0
+    result = [None] * ran
+    for step, mean_return, length, completed in zip(history["eval_steps"], history["eval_returns"],
+                                                    history["eval_lengths"], history["eval_episodes"]):
+        segment = segment_of(step, steps_per_task, num_segments)
+        good = completed > 0 and length < threshold and (length_only or mean_return > 0)
+        if segment < ran and result[segment] is None and good:
             result[segment] = step - segment * steps_per_task
     return result
 
@@ -339,50 +424,158 @@ def write_summary(path, summary):
     path.write_text(json.dumps(summary, indent=2, default=str))
 
 
+def save_checkpoint(path, state):
+    """torch.save to a temporary file, then an atomic rename: a crash mid-write keeps the previous checkpoint."""
+    tmp = path.with_name(path.name + ".tmp")
+    torch.save(state, tmp)
+    os.replace(tmp, path)
+
+
+def hms(seconds):
+    seconds = int(seconds)
+    return f"{seconds // 3600}:{seconds % 3600 // 60:02d}:{seconds % 60:02d}"
+
+
+class Progress:
+    """A progress line about every 10 s. Its rate (and the ETA) is measured over the last few minutes of the
+    current phase only: the random-action phase before learning starts runs many times faster than training."""
+
+    def __init__(self, total, learning_starts, step=0, interval=10.0):
+        self.total, self.learning_starts, self.interval, self.last = total, learning_starts, interval, time.time()
+        self.marks = deque([(self.last, step)], maxlen=30)  # (time, step), one per line: ~5 minutes
+
+    def line(self, step, last_return, now):
+        learning = step > self.learning_starts
+        if self.marks and (self.marks[0][1] > self.learning_starts) != learning:
+            self.marks.clear()  # a new phase: its rate starts from here
+        self.marks.append((now, step))
+        (t0, s0), episode = self.marks[0], "-" if last_return is None else f"{last_return:.1f}"
+        rate = (step - s0) / (now - t0) if now > t0 else None
+        if rate is None or rate <= 0:
+            sps, eta = "-", "ETA -"
+        elif learning:
+            sps, eta = f"{rate:.0f}", f"ETA {hms((self.total - step) / rate)}"
+        else:
+            sps, eta = f"{rate:.0f}", f"learning starts in {hms((self.learning_starts - step) / rate)}"
+        return (f"{step}/{self.total} ({100 * step / self.total:.1f}%) SPS {sps} {eta} "
+                f"last episodic return {episode}")
+
+    def __call__(self, step, last_return):
+        now = time.time()
+        if now - self.last >= self.interval:
+            self.last = now
+            print(self.line(step, last_return, now), file=sys.stderr, flush=True)
+
+
 if __name__ == "__main__":
     args = tyro.cli(Args)
+    checkpoint = None
+    if args.resume is not None:  # continue that run with its own arguments
+        run_dir = Path(args.resume)
+        if (run_dir / "summary.json").is_file() and json.loads((run_dir / "summary.json").read_text())["status"] == "ok":
+            fail(f"--resume {args.resume}: that run has already finished")
+        if not (run_dir / "checkpoint.pt").is_file():
+            fail(f"--resume {args.resume}: no checkpoint.pt in that folder")
+        checkpoint = torch.load(run_dir / "checkpoint.pt", weights_only=False)
+        args = Args(**{**checkpoint["args"], "progress": args.progress, "resume": args.resume})
     if args.total_timesteps is None:
         args.total_timesteps = len(args.tasks) * args.steps_per_task
-    validate(args)
-    run_name = f"{args.env_id}__{args.exp_name}__{args.seed}__{int(time.time())}"
-    run_dir = Path(args.runs_dir) / run_name
-    writer = SummaryWriter(str(run_dir))
-    writer.add_text(
-        "hyperparameters",
-        "|param|value|\n|-|-|\n%s" % ("\n".join([f"|{key}|{value}|" for key, value in vars(args).items()])),
-    )
+    try:
+        validate(args)
+    except ValueError as e:
+        fail(e)
+    run_name = checkpoint["run_name"] if checkpoint else f"{args.env_id}__{args.exp_name}__{args.seed}__{int(time.time())}"
+    run_dir = Path(args.resume) if checkpoint else Path(args.runs_dir) / run_name
+    if args.track:
+        import wandb
+
+        wandb.init(project=args.wandb_project_name, entity=args.wandb_entity, sync_tensorboard=True,
+                   config=vars(args), name=run_name, id=run_name, resume="allow", save_code=True)
+    # a resumed run drops what the interrupted one logged after its checkpoint
+    writer = SummaryWriter(str(run_dir), purge_step=checkpoint["loop"]["global_step"] + 1 if checkpoint else None)
+    if not checkpoint:
+        writer.add_text("hyperparameters", "|param|value|\n|-|-|\n%s" % (
+            "\n".join([f"|{key}|{value}|" for key, value in vars(args).items()])))
 
     random.seed(args.seed)
     np.random.seed(args.seed)
     torch.manual_seed(args.seed)
+    if args.torch_deterministic:
+        os.environ.setdefault("CUBLAS_WORKSPACE_CONFIG", ":4096:8")  # cuBLAS reproducibility; before CUDA starts
     torch.backends.cudnn.deterministic = args.torch_deterministic
+    torch.use_deterministic_algorithms(args.torch_deterministic)
     device = torch.device("cuda" if torch.cuda.is_available() and args.cuda else "cpu")
 
-    status, error, env, eval_env = "ok", None, None, None
-    global_step, start_time, eval_time = 0, time.time(), 0.0
-    eval_steps, eval_returns, eval_lengths, eval_episodes, eval_tasks = [], [], [], [], []
+    history = dict(eval_steps=[], eval_returns=[], eval_lengths=[], eval_episodes=[], eval_tasks=[])
+    losses, status, error, env, eval_env = {}, "ok", None, None, None
+    global_step, n_updates, eval_time, last_return, start_step = 0, 0, 0.0, None, 0
+    start_time, stop_requested = time.time(), False
+
+    def request_stop(signum, frame):
+        global stop_requested
+        stop_requested = True
+        signal.signal(signal.SIGINT, signal.default_int_handler)  # a second Ctrl-C stops at once
+        print("\nstopping at the end of this episode (Ctrl-C again to stop now)", file=sys.stderr, flush=True)
+
+    signal.signal(signal.SIGINT, request_stop)
     try:
         env_kwargs = dict(tasks=args.tasks, steps_per_task=args.steps_per_task, max_slip=args.max_slip,
                           obs_size=args.obs_size, max_episode_steps=args.max_episode_steps)
         env = envs.make_env(args.env_id, args.drift, args.severity, args.seed, **env_kwargs)
         eval_env = envs.make_env(args.env_id, args.drift, args.severity, args.seed + 100, **env_kwargs)
         env.action_space.seed(args.seed)
-        eval_env.reset(seed=args.seed + 100)
         obs_shape, n_actions = env.observation_space.shape, env.action_space.n
 
-        q_network = QNetwork(obs_shape, n_actions, args.feature_dim, args.hidden_dims).to(device)
+        q_network = QNetwork(obs_shape, n_actions, args.feature_dim, args.hidden_dim, args.hidden_layers).to(device)
         target_network = copy.deepcopy(q_network)
         optimizer = torch.optim.Adam(q_network.parameters(), lr=args.learning_rate)
-        consolidation = Consolidation(list(q_network.parameters()), args.num_consolidation_variables, args.g12,
-                                      args.c1, args.consolidation_lr)  # after the target copy and .to(device)
-
+        consolidation = Consolidation(list(q_network.parameters()), args.num_consolidation_variables, args.g12, args.c1,
+                                      args.consolidation_lr)  # after the deepcopy and .to(device)
         rb = ReplayBuffer(args.buffer_size, obs_shape, args.n_step, args.gamma, np.random.default_rng(args.seed))
         eval_rng = np.random.default_rng(args.seed + 100)
-        obs, info = env.reset(seed=args.seed)
-        rb.start_episode(obs)
-        episode_return, episode_length, last_return, n_updates = 0.0, 0, float("nan"), 0
-        start_time, last_print = time.time(), time.time()
-        for global_step in range(1, args.total_timesteps + 1):
+        stateful = dict(q_network=q_network, target_network=target_network, optimizer=optimizer, rb=rb)
+        stateful["consolidation"] = consolidation  # the whole chain, u_2..u_K included
+
+        sizes = [f"obs {args.obs_size}x{args.obs_size}", f"hidden {args.hidden_layers} x {args.hidden_dim}",
+                 f"batch {args.batch_size}"]
+        sizes.append(f"K {args.num_consolidation_variables}")
+        print(f"{args.exp_name}: {args.env_id}, drift {args.drift} ({args.severity}), seed {args.seed}, device {device}, "
+              f"{', '.join(sizes)}, {args.total_timesteps} steps; run folder {run_dir}", file=sys.stderr, flush=True)
+        if device.type == "cpu" and args.obs_size * args.batch_size >= 84 * 32:  # the paper's sizes
+            x, tic = torch.zeros((args.batch_size, *obs_shape), dtype=torch.uint8), time.time()
+            for _ in range(3):
+                q_network(x).sum().backward()
+            q_network.zero_grad()  # ~2 such passes an update (the online and the target network) plus acting
+            updates = (args.total_timesteps - args.learning_starts) / args.train_frequency
+            estimate = (time.time() - tic) / 3 * 2 * updates + 2e-3 * args.total_timesteps  # ~2 ms an env step
+            print(f"warning: paper-scale networks on the CPU: roughly {hms(estimate)} for {args.total_timesteps} "
+                  f"steps; for a CPU run try --obs-size 16 --batch-size 8 (see the docstring)", file=sys.stderr)
+
+        if checkpoint:  # everything as it was at the end of the checkpoint's step; the env resets from there
+            for name, obj in stateful.items():
+                obj.load_state_dict(checkpoint[name])
+            env.unwrapped.load_state_dict(checkpoint["env"])
+            eval_env.unwrapped.load_state_dict(checkpoint["eval_env"])
+            (start_step, n_updates, last_return, history, losses, eval_time, elapsed) = (
+                checkpoint["loop"][k] for k in ("global_step", "n_updates", "last_return", "history", "losses",
+                                                "eval_time", "elapsed"))
+            start_time, rng = time.time() - elapsed, checkpoint["rng"]
+            random.setstate(rng["python"])
+            np.random.set_state(rng["numpy"])
+            torch.set_rng_state(rng["torch"])
+            if rng["cuda"] is not None:
+                torch.cuda.set_rng_state_all(rng["cuda"])
+            eval_rng.bit_generator.state = rng["eval"]
+            obs, info = env.reset()  # the frame the memory already holds as this episode's first
+        else:
+            obs, info = env.reset(seed=args.seed)
+            eval_env.reset(seed=args.seed + 100)
+            rb.start_episode(obs)
+        every = args.checkpoint_frequency or math.inf  # a checkpoint at the first episode end after each multiple
+        next_checkpoint = (start_step // every + 1) * every
+        episode_return, episode_length, checkpoint_due = 0.0, 0, False
+        progress = Progress(args.total_timesteps, args.learning_starts, start_step)
+        for global_step in range(start_step + 1, args.total_timesteps + 1):
             # ALGO LOGIC: put action logic here: epsilon-greedy with the Q network
             epsilon = linear_schedule(args.start_e, args.end_e, args.exploration_steps, global_step - 1)
             if random.random() < epsilon:
@@ -403,6 +596,9 @@ if __name__ == "__main__":
                 writer.add_scalar("drift/value", info["drift"], global_step)
                 writer.add_scalar("charts/task", info["task"], global_step)
                 last_return, episode_return, episode_length = episode_return, 0.0, 0
+                checkpoint_due = stop_requested or global_step >= next_checkpoint
+                if checkpoint_due:
+                    env_state = env.unwrapped.state_dict()  # before the reset: a resumed run resets from here
                 obs, info = env.reset()
                 rb.start_episode(obs)
             else:
@@ -414,83 +610,91 @@ if __name__ == "__main__":
             # ALGO LOGIC: training
             if global_step > args.learning_starts:
                 if global_step % args.train_frequency == 0:
-                    data = rb.sample(args.batch_size)
-                    observations = torch.as_tensor(data.observations, device=device)
-                    actions = torch.as_tensor(data.actions, device=device)
-                    returns = torch.as_tensor(data.returns, device=device)
-                    bootstrap_observations = torch.as_tensor(data.bootstrap_observations, device=device)
-                    discounts = torch.as_tensor(data.discounts, device=device)
-                    with torch.no_grad():  # double Q: the online network picks a', the target network rates it
-                        next_actions = q_network(bootstrap_observations).argmax(1, keepdim=True)
-                        target_q = target_network(bootstrap_observations).gather(1, next_actions).squeeze(1)
-                        td_target = returns + discounts * target_q
-                    old_val = q_network(observations).gather(1, actions[:, None]).squeeze(1)
-                    loss = F.mse_loss(td_target, old_val)
-
-                    optimizer.zero_grad()
-                    loss.backward()
-                    optimizer.step()
-                    consolidation.step()  # u_1^{t+1/2} -> u_1^{t+1}, and the slow variables u_2..u_K
+                    data = Batch(*(torch.as_tensor(x, device=device) for x in rb.sample(args.batch_size)))
                     n_updates += 1
+                    next_q_value = td_target(data, q_network, target_network)
+                    old_val, td_loss = update_q(data, next_q_value, q_network, optimizer, consolidation)
 
                     if n_updates % 100 == 0:
-                        losses = {"td_loss": loss}
-                        for name, value in losses.items():
+                        logged = {"losses/td_loss": td_loss, "losses/q_values": old_val.mean()}
+                        logged.update({f"consolidation/u{k}_distance": d
+                                       for k, d in enumerate(consolidation.distances(), 2)})
+                        for tag, value in logged.items():
                             if not torch.isfinite(value):
-                                raise RuntimeError(f"non-finite {name} at step {global_step}: {value.item()}")
+                                raise RuntimeError(f"non-finite {tag} at step {global_step}: {value.item()}")
+                            losses[tag] = value.item()
+                            writer.add_scalar(tag, losses[tag], global_step)
                         sps = int(global_step / (time.time() - start_time - eval_time))
-                        writer.add_scalar("losses/td_loss", loss.item(), global_step)
-                        writer.add_scalar("losses/q_values", old_val.mean().item(), global_step)
                         writer.add_scalar("charts/epsilon", epsilon, global_step)
                         writer.add_scalar("charts/SPS", sps, global_step)
-                        for k, distance in enumerate(consolidation.distances().tolist(), start=2):
-                            writer.add_scalar(f"consolidation/u{k}_distance", distance, global_step)
 
                 # update target network
                 if global_step % args.target_network_frequency == 0:
                     target_network.load_state_dict(q_network.state_dict())
 
-            # evaluation on the current task and slip value, every eval_frequency steps and at the end
+            # evaluation on the current slip value and the task of the segment trained on, every eval_frequency
+            # steps and at the end
             if global_step % args.eval_frequency == 0 or global_step == args.total_timesteps:
                 eval_start = time.time()
-                mean_return, mean_length, completed, task = evaluate(
-                    q_network, eval_env, env, args.eval_steps, args.eval_epsilon, eval_rng, device)
-                eval_steps.append(global_step)
-                eval_returns.append(mean_return)
-                eval_lengths.append(mean_length)
-                eval_episodes.append(completed)
-                eval_tasks.append(task)
+                task = args.tasks[segment_of(global_step, args.steps_per_task, len(args.tasks))]
+                mean_return, mean_length, completed = evaluate(
+                    q_network, eval_env, env, task, args.eval_steps, args.eval_epsilon, eval_rng, device)
+                for key, value in zip(history, (global_step, mean_return, mean_length, completed, task)):
+                    history[key].append(value)
                 writer.add_scalar("eval/episodic_return", mean_return, global_step)
                 writer.add_scalar("eval/episodic_length", mean_length, global_step)
-                writer.add_scalar("eval/auc", float(np.trapezoid(eval_returns, eval_steps)), global_step)
+                writer.add_scalar("eval/auc", float(np.trapezoid(history["eval_returns"], history["eval_steps"])),
+                                  global_step)
                 eval_time += time.time() - eval_start
 
-            if args.progress and time.time() - last_print > 10:
-                last_print, elapsed = time.time(), time.time() - start_time
-                eta = int((args.total_timesteps - global_step) * elapsed / global_step)
-                print(f"{global_step}/{args.total_timesteps} ({100 * global_step / args.total_timesteps:.1f}%) "
-                      f"SPS {global_step / elapsed:.0f} ETA {eta // 3600}:{eta % 3600 // 60:02d}:{eta % 60:02d} "
-                      f"last episodic return {last_return:.1f}", file=sys.stderr, flush=True)
+            if checkpoint_due:  # the end of a step at which an episode ended: a resumed run continues from here
+                writer.flush()  # what was logged up to here is kept; a resumed run purges only later steps
+                save_checkpoint(run_dir / "checkpoint.pt", dict(
+                    args=dataclasses.asdict(args), run_name=run_name, **{k: v.state_dict() for k, v in stateful.items()},
+                    env=env_state, eval_env=eval_env.unwrapped.state_dict(),
+                    rng=dict(python=random.getstate(), numpy=np.random.get_state(), torch=torch.get_rng_state(),
+                             cuda=torch.cuda.get_rng_state_all() if device.type == "cuda" else None,
+                             eval=eval_rng.bit_generator.state),
+                    loop=dict(global_step=global_step, n_updates=n_updates, last_return=last_return, history=history,
+                              losses=losses, eval_time=eval_time, elapsed=time.time() - start_time)))
+                next_checkpoint = (global_step // every + 1) * every
+                checkpoint_due = False
+                if stop_requested:
+                    status = "interrupted"
+                    break
+            if args.progress:
+                progress(global_step, last_return)
 
-        if args.save_model:
-            model = {"q_network": q_network.state_dict(), "consolidation": consolidation.state_dict()}
+        if args.save_model and status == "ok":  # the live parameters (a copy: no view into anything larger)
+            model = {"q_network": {k: v.clone() for k, v in q_network.state_dict().items()}}
             torch.save(model, run_dir / f"{args.exp_name}.pt")
-            print(f"model saved to {run_dir / f'{args.exp_name}.pt'}")
-    except BaseException as e:  # also KeyboardInterrupt: the summary below records the failure
+            print(f"model saved to {run_dir / f'{args.exp_name}.pt'}", file=sys.stderr)
+    except KeyboardInterrupt:  # a second Ctrl-C: stop now; the last checkpoint (if any) stays
+        status = "interrupted"
+    except BaseException as e:
         status, error = "failed", f"{type(e).__name__}: {e}"
         raise
     finally:
         wall_time = time.time() - start_time
+        eval_returns, eval_steps = history["eval_returns"], history["eval_steps"]
+        thresholds = {f"steps_to_threshold{suffix}": steps_to_threshold(
+            history, args.steps_per_task, len(args.tasks), global_step, args.good_episode_length, length_only)
+            for suffix, length_only in (("", False), ("_length", True))}
         write_summary(run_dir / "summary.json", dict(
             status=status, error=error, final_eval_return=eval_returns[-1] if eval_returns else None,
             auc=float(np.trapezoid(eval_returns, eval_steps)) if eval_returns else None,
             sps=global_step / max(wall_time - eval_time, 1e-9), wall_time_s=wall_time, eval_time_s=eval_time,
-            global_step=global_step, physics_errors=0, eval_steps=eval_steps, eval_returns=eval_returns,
-            eval_lengths=eval_lengths, eval_episodes=eval_episodes, eval_tasks=eval_tasks,
-            steps_to_threshold=steps_to_threshold(eval_steps, eval_lengths, eval_episodes, args.steps_per_task,
-                                                  len(args.tasks), args.good_episode_length),
-            args=dataclasses.asdict(args)))
+            global_step=global_step, n_updates=n_updates, device=str(device), losses=losses, physics_errors=0,
+            **history, **thresholds, args=dataclasses.asdict(args)))
         writer.close()
         for opened in (env, eval_env):
             if opened is not None:
                 opened.close()
+    if status == "interrupted":
+        where = (f"resume with: python {sys.argv[0]} --resume {run_dir}" if (run_dir / "checkpoint.pt").is_file()
+                 else "no checkpoint was written yet")
+        print(f"interrupted at step {global_step}; {where}", file=sys.stderr)
+        sys.exit(130)
+    (run_dir / "checkpoint.pt").unlink(missing_ok=True)  # finished: nothing to resume
+    final = "-" if not history["eval_returns"] else f"{history['eval_returns'][-1]:.1f}"
+    print(f"done: final eval return {final}; summary in {run_dir / 'summary.json'}", file=sys.stderr)

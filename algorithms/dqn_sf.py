@@ -1,31 +1,35 @@
-"""Simple successor features (Simple SF, Chua et al. 2024) on a double DQN base, slippery 3D four rooms.
+"""Simple successor features (Simple SF, Chua et al. 2024) on double DQN (the paper's "SF") in slippery four rooms.
 
-The SF agent of the paper's four-rooms experiments (Section 5, "What should be stabilized"; paper Eqs. 4-7,
-SPEC sections 3, 4 and 7), over the task schedule T1, T2, T1, T2 (5M env steps each; task 2 reverses the
-rewards of task 1). The env owns the schedule and the drift; this script only reads info["task"] and info["drift"].
+The SF agent of the paper's four-rooms experiments (Section 5, "What should be stabilized"; Section 3.2,
+Eqs. 4-7; Appendix "Agents"), over the task schedule T1, T2, T1, T2 (5M env steps each; task 2 reverses the
+rewards of task 1). The env owns the schedule and the drift; this script reads info["drift"] and info["task"].
+Details, metrics and deviations: docs/fourrooms.md.
 
     Q(s, a, w) = psi(s, a, w)^T w,  phi_bar(s) = rep(s) / |rep(s)| (stop-gradient), w a learned vector.
-    L_w   = 0.5 (r_{t+1} - phi_bar(s_{t+1})^T w)^2          (trains w only)
-    L_psi = 0.5 (y - psi(s_t, a_t, w)^T w)^2                (trains psi only)
+    L_w   = 0.5 (r_{t+1} - phi_bar(s_{t+1})^T w)^2          (Eq. 5: trains w only)
+    L_psi = 0.5 (y - psi(s_t, a_t, w)^T w)^2                (Eq. 6: trains psi only)
     y = sum_{j<k} gamma^j r_{t+j+1} + gamma^k psi_target(s_{t+k}, a', w)^T w,  a' = argmax_b Q(s_{t+k}, b, w),
     k = min(n, steps to the episode end); no bootstrap when the episode terminated within the k steps.
 
-Run (paper scale, 20M steps: needs a GPU and days):
-    python algorithms/dqn_sf.py --drift periodic --severity severe --seed 1
-CPU check (~15 s on a 2-core CPU, mostly start-up; at 84x84 one update costs ~1 s on such a CPU):
-    python algorithms/dqn_sf.py --total-timesteps 400 --steps-per-task 200 --learning-starts 50 \
-        --train-frequency 2 --batch-size 8 --buffer-size 1000 --eval-frequency 200 --eval-steps 50 --obs-size 16
+    python algorithms/dqn_sf.py --drift periodic --severity severe --seed 1  # paper scale, 20M steps: a GPU, days
+    python algorithms/dqn_sf.py --total-timesteps 400 --steps-per-task 200 --learning-starts 50 --train-frequency 2 \
+        --batch-size 8 --buffer-size 1000 --eval-frequency 200 --eval-steps 50 --obs-size 16  # CPU, ~15 s
+    python algorithms/dqn_sf.py --resume runs/<run folder>  # continue an interrupted run from its checkpoint
 """
 import copy
 import dataclasses
+import importlib.util
 import json
+import math
 import os
 import random
+import signal
 import sys
 import time
+from collections import deque
 from dataclasses import dataclass
 from pathlib import Path
-from typing import NamedTuple, Optional
+from typing import Literal, NamedTuple, Optional
 
 import numpy as np
 import torch
@@ -45,23 +49,34 @@ class Args:
     seed: int = 1
     """seed of the experiment (torch, numpy, random, the env's drift and slips; eval env: seed + 100)"""
     torch_deterministic: bool = True
-    """if toggled, `torch.backends.cudnn.deterministic=True`"""
+    """if toggled, deterministic torch algorithms (`torch.use_deterministic_algorithms`, cudnn, cuBLAS workspace)"""
     cuda: bool = True
     """if toggled, cuda will be enabled when available"""
+    track: bool = False
+    """if toggled, this experiment will be tracked with Weights and Biases (needs `pip install wandb`)"""
+    wandb_project_name: str = "fast-slow-sf"
+    """the wandb's project name"""
+    wandb_entity: Optional[str] = None
+    """the entity (team) of wandb's project"""
     save_model: bool = False
-    """whether to save the model state dicts into `{runs_dir}/{run_name}/{exp_name}.pt`"""
+    """whether to save the live parameters into `{runs_dir}/{run_name}/{exp_name}.pt` at the end"""
     runs_dir: str = "runs"
-    """folder that receives `{run_name}/` (TensorBoard events, summary.json, saved model)"""
+    """folder that receives `{run_name}/` (TensorBoard events, summary.json, checkpoint, saved model)"""
     progress: bool = True
     """print a progress line to stderr about every 10 seconds"""
+    checkpoint_frequency: int = 1_000_000
+    """env steps between checkpoints (written at the first episode end after each multiple; 0: none)"""
+    resume: Optional[str] = None
+    """a run folder to continue from its checkpoint.pt, with that run's saved arguments"""
 
-    # Environment (SPEC section 3)
+    # Environment (paper Appendix "Environments: Slippery 3D Four Rooms", table "3D Slippery Four Rooms
+    # Environment Specific Parameters"; docs/envs.md)
     env_id: str = "fourrooms"
     """the environment id: only `fourrooms` (slippery 3D four rooms) for this script"""
-    drift: str = "periodic"
-    """drift process of the slip probability: periodic, nonperiodic, ou or none"""
-    severity: str = "severe"
-    """drift amplitude: mild, moderate or severe (25 / 50 / 100 % of max_slip)"""
+    drift: Literal["periodic", "nonperiodic", "ou", "none"] = "periodic"
+    """drift process of the slip probability"""
+    severity: Literal["mild", "moderate", "severe"] = "severe"
+    """drift amplitude: 25 / 50 / 100 % of max_slip"""
     tasks: tuple[int, ...] = (1, 2, 1, 2)
     """the task schedule (1: green +1 / yellow -1, 2: reversed); e.g. `--tasks 1` for task 1 only"""
     steps_per_task: int = 5_000_000
@@ -73,13 +88,13 @@ class Args:
     max_episode_steps: int = 4000
     """episodes truncate after this many steps"""
 
-    # Algorithm (SPEC section 7)
+    # Algorithm (paper table "3D Slippery Four Rooms Environment Specific Parameters"; docs/fourrooms.md)
     total_timesteps: Optional[int] = None
     """total env steps of the run; None: len(tasks) * steps_per_task"""
     learning_rate: float = 1e-4
     """the learning rate of the SF network's Adam optimizer (encoder + SF head)"""
     w_learning_rate: float = 1e-3
-    """the learning rate of w's Adam optimizer (paper table "task learning rate")"""
+    """the learning rate of w's Adam optimizer (paper table "3D Slippery Four Rooms ...": task learning rate)"""
     buffer_size: int = 100_000
     """replay memory size in frames (one frame a slot; each episode end takes one slot without a transition)"""
     gamma: float = 0.99
@@ -103,9 +118,9 @@ class Args:
     feature_dim: int = 128
     """width of the encoder's output layer rep = ReLU(Linear(feature_dim)): the dimension of phi, psi and w"""
     hidden_dim: int = 256
-    """hidden layer of the SF head [rep, w] -> hidden_dim -> |A| * feature_dim"""
+    """width of the hidden layer of the SF head [rep, w] -> hidden_dim -> |A| * feature_dim"""
 
-    # Evaluation (SPEC section 3)
+    # Evaluation (docs/fourrooms.md, "Metrics")
     eval_frequency: int = 100_000
     """env steps between evaluations (one more at the end of training)"""
     eval_steps: int = 20_000
@@ -113,37 +128,46 @@ class Args:
     eval_epsilon: float = 0.1
     """epsilon of the evaluation policy"""
     good_episode_length: int = 1000
-    """steps_to_threshold: first evaluation of a segment with mean episode length below this"""
+    """steps_to_threshold: first evaluation of a segment with mean episode length below this (and return > 0)"""
 
 
 def validate(args):
-    """Refuse bad input before any work (ValueError with the valid choices)."""
+    """Refuse bad input before any work (ValueError saying what is wrong)."""
     envs.check_env_id(args.env_id)
     if args.env_id != envs.FOURROOMS:
         raise ValueError(f"this script runs slippery four rooms only (--env-id {envs.FOURROOMS}), got {args.env_id!r}")
-    if args.drift not in envs.DRIFTS:
-        raise ValueError(f"unknown drift {args.drift!r}; valid: {', '.join(envs.DRIFTS)}")
-    if args.severity not in envs.SEVERITIES:
-        raise ValueError(f"unknown severity {args.severity!r}; valid: {', '.join(envs.SEVERITIES)}")
     if not args.tasks or any(task not in (1, 2) for task in args.tasks):
         raise ValueError(f"--tasks must be a non-empty sequence of 1 and 2, got {args.tasks}")
-    positive = ("steps_per_task", "buffer_size", "n_step", "target_network_frequency", "batch_size",
+    positive = ["total_timesteps", "steps_per_task", "buffer_size", "n_step", "target_network_frequency", "batch_size",
                 "exploration_steps", "train_frequency", "feature_dim", "hidden_dim", "eval_frequency", "eval_steps",
-                "max_episode_steps", "good_episode_length", "learning_rate", "w_learning_rate")
-    for name in positive + ("total_timesteps",):
+                "max_episode_steps", "good_episode_length", "learning_rate", "w_learning_rate"]
+    for name in positive:
         if not getattr(args, name) > 0:
             raise ValueError(f"--{name.replace('_', '-')} must be > 0, got {getattr(args, name)}")
+    for name in ["checkpoint_frequency"]:
+        if not getattr(args, name) >= 0:
+            raise ValueError(f"--{name.replace('_', '-')} must be >= 0, got {getattr(args, name)}")
     if not args.n_step <= args.learning_starts < args.total_timesteps:  # n steps: a first complete window
         raise ValueError(f"--learning-starts ({args.learning_starts}) must be in [n_step ({args.n_step}), "
                          f"--total-timesteps ({args.total_timesteps}))")
     if args.buffer_size < args.n_step + 2:
         raise ValueError(f"--buffer-size must be >= n_step + 2 = {args.n_step + 2}, got {args.buffer_size}")
+    if args.batch_size > args.buffer_size:
+        raise ValueError(f"--batch-size ({args.batch_size}) must be <= --buffer-size ({args.buffer_size})")
     if not 0 < args.gamma <= 1:
         raise ValueError(f"--gamma must be in (0, 1], got {args.gamma}")
     if not 0 <= args.end_e <= args.start_e <= 1 or not 0 <= args.eval_epsilon <= 1:
         raise ValueError("epsilons must satisfy 0 <= end_e <= start_e <= 1 and 0 <= eval_epsilon <= 1")
     if not 0 <= args.max_slip <= 1 or args.obs_size < 8:
         raise ValueError("--max-slip must be in [0, 1] and --obs-size >= 8")
+    if args.track and importlib.util.find_spec("wandb") is None:
+        raise ValueError("--track needs Weights and Biases: pip install wandb")
+
+
+def fail(message):
+    """Bad input: one line and exit status 2, before any work (no run folder, no traceback)."""
+    print(f"error: {message}", file=sys.stderr)
+    sys.exit(2)
 
 
 # ----------------------------------------------------------------------------------------------------------
@@ -166,6 +190,8 @@ class ReplayBuffer:
     after it. `capacity` counts slots: the memory holds capacity minus (episode ends in it) transitions.
     A slot can be sampled once its k-step window (k = n, fewer where the episode ends first) is written;
     slots are overwritten oldest first, so a window is never half old, half new."""
+
+    ARRAYS = ("frames", "actions", "rewards", "acted", "terminated", "ended", "written")
 
     def __init__(self, capacity, obs_shape, n_step, gamma, rng):
         if capacity < n_step + 2:
@@ -237,13 +263,32 @@ class ReplayBuffer:
         return Batch(self.frames[idx], self.actions[idx], self.rewards[idx], self.frames[(idx + 1) % self.capacity],
                      returns, self.frames[(idx + k) % self.capacity], discounts)
 
+    def state_dict(self):
+        """The filled slots (as tensors sharing the arrays' memory: torch.save writes them without a copy, so
+        save before the next add), the counters and the sampler's RNG."""
+        size = min(self.frames_written, self.capacity)
+        arrays = {name: torch.from_numpy(getattr(self, name)[:size]) for name in self.ARRAYS}
+        return {**arrays, "capacity": self.capacity, "n_step": self.n_step, "frames_written": self.frames_written,
+                "in_episode": self.in_episode, "rng": self.rng.bit_generator.state}
+
+    def load_state_dict(self, state):
+        if (state["capacity"], state["n_step"]) != (self.capacity, self.n_step):
+            raise ValueError(f"state of a memory with capacity {state['capacity']} and n_step {state['n_step']}, "
+                             f"this one has {self.capacity} and {self.n_step}")
+        size = len(state["frames"])
+        for name in self.ARRAYS:
+            getattr(self, name)[:size] = state[name].numpy()
+        self.written[size:], self.acted[size:], self.ended[size:] = -1, False, False  # never written
+        self.frames_written, self.in_episode = state["frames_written"], state["in_episode"]
+        self.rng.bit_generator.state = state["rng"]
+
 
 # ----------------------------------------------------------------------------------------------------------
 # Networks
 # ----------------------------------------------------------------------------------------------------------
 class Encoder(nn.Module):
     """4 x (32 filters, 3x3; strides 2, 1, 1, 1; padding 1 as the authors' SAME) on pixels / 255, then
-    rep = ReLU(Linear(feature_dim)) (SPEC section 4)."""
+    rep = ReLU(Linear(feature_dim)) (docs/fourrooms.md, "Implementation details")."""
 
     def __init__(self, obs_shape, feature_dim):
         super().__init__()
@@ -264,8 +309,9 @@ class Encoder(nn.Module):
 
 
 class SFNetwork(nn.Module):
-    """Simple SF, four rooms (SPEC section 4): rep = encoder(s); psi(s, ., w) = head([rep, w]) with
-    head = Linear(256) -> ReLU -> Linear(|A| d); Q(s, ., w) = psi(s, ., w)^T w; phi_bar(s) = rep / |rep|."""
+    """Simple SF, four rooms (docs/fourrooms.md, "Implementation details"): rep = encoder(s);
+    psi(s, ., w) = head([rep, w]) with head = Linear(hidden_dim) -> ReLU -> Linear(|A| d);
+    Q(s, ., w) = psi(s, ., w)^T w; phi_bar = rep / |rep|."""
 
     def __init__(self, obs_shape, n_actions, feature_dim, hidden_dim):
         super().__init__()
@@ -286,7 +332,7 @@ class SFNetwork(nn.Module):
 
     @torch.no_grad()
     def features(self, x):
-        """phi_bar(s) = rep(s) / |rep(s)|, the basis features, with no gradient (stop-gradient)."""
+        """phi_bar(s) = rep(s) / |rep(s)|, the basis features, with no gradient (the stop-gradient of Eq. 5)."""
         return F.normalize(self.encoder(x), dim=1)
 
 
@@ -295,12 +341,51 @@ def linear_schedule(start_e: float, end_e: float, duration: int, t: int):
     return max(slope * t + start_e, end_e)
 
 
-def evaluate(q_values, eval_env, train_env, steps, epsilon, rng, device):
-    """Run the epsilon-greedy policy for `steps` env steps under the training env's current slip value and
-    task, held fixed (the training drift does not advance). Returns the mean return and length over the
+def td_target(data, sf_network, target_network, w):
+    """Double Q on the n-step return through Q = psi^T w (w a constant here): the online network picks a', the
+    target network rates it, y = R^(k) + gamma^k psi_target(s_{t+k}, a', w)^T w (gamma^k = 0 after a terminal)."""
+    with torch.no_grad():
+        next_actions = sf_network(data.bootstrap_observations, w).argmax(1, keepdim=True)
+        target_q = target_network(data.bootstrap_observations, w).gather(1, next_actions).squeeze(1)
+        return data.returns + data.discounts * target_q
+
+
+def update_sf(data, next_q_value, sf_network, w, optimizer):
+    """One Adam step of the SF network (encoder + SF head) on L_psi = 0.5 (y - psi(s_t, a_t, w)^T w)^2 (Eq. 6);
+    w is a constant in it (input and readout): L_psi trains psi only."""
+    old_val = sf_network(data.observations, w.detach()).gather(1, data.actions[:, None]).squeeze(1)
+    loss = 0.5 * F.mse_loss(old_val, next_q_value)
+
+    optimizer.zero_grad()
+    loss.backward()
+    optimizer.step()
+    return old_val.detach(), loss.detach()
+
+
+def update_w(data, sf_network, w, w_optimizer):
+    """One Adam step of w on L_w = 0.5 (R_{t+1} - phi_bar(S_{t+1})^T w)^2 (Eq. 5), on the stop-gradient basis
+    features of the network as it is after its own step: L_w trains w only."""
+    phi = sf_network.features(data.next_observations)
+    reward_loss = 0.5 * ((data.rewards - phi @ w) ** 2).mean()
+    w_optimizer.zero_grad()
+    reward_loss.backward()
+    w_optimizer.step()
+    return reward_loss.detach()
+
+
+def segment_of(step, steps_per_task, num_segments):
+    """The task segment of the schedule that env step `step` (1-based) belongs to. An evaluation after step
+    k * steps_per_task runs the policy trained on segment k - 1 (on its task), so it belongs to segment k - 1."""
+    return min((step - 1) // steps_per_task, num_segments - 1)
+
+
+def evaluate(q_values, eval_env, train_env, task, steps, epsilon, rng, device):
+    """Run the epsilon-greedy policy for `steps` env steps on `task` under the training env's current slip
+    value, held fixed (the training drift does not advance). Returns the mean return and length over the
     episodes completed in the window (the unfinished last one is dropped; if none completed, the unfinished
-    one is reported), the number completed and the task evaluated."""
+    one is reported) and the number completed."""
     state = envs.match_drift(eval_env, train_env)
+    eval_env.get_wrapper_attr("hold")(state["drift"], task)  # at a switch: the task the policy was trained on
     obs, _ = eval_env.reset()
     returns, lengths, episode_return, episode_length = [], [], 0.0, 0
     for step in range(steps):
@@ -320,16 +405,21 @@ def evaluate(q_values, eval_env, train_env, steps, epsilon, rng, device):
     completed = len(returns)
     if completed == 0:
         returns, lengths = [episode_return], [episode_length]
-    return float(np.mean(returns)), float(np.mean(lengths)), completed, state["task"]
+    return float(np.mean(returns)), float(np.mean(lengths)), completed
 
 
-def steps_to_threshold(eval_steps, eval_lengths, eval_episodes, steps_per_task, num_segments, threshold):
-    """Per task segment: env steps from the segment start to its first evaluation whose mean episode length
-    is below `threshold` (evaluations with no completed episode do not count); None if never."""
-    result = [None] * num_segments
-    for step, length, completed in zip(eval_steps, eval_lengths, eval_episodes):
-        segment = min(step // steps_per_task, num_segments - 1)  # the env's task at that step
-        if result[segment] is None and completed > 0 and length < threshold:
+def steps_to_threshold(history, steps_per_task, num_segments, last_step, threshold, length_only=False):
+    """Per task segment that ran (up to env step `last_step`): env steps from the segment start to its first
+    evaluation with a completed episode, mean episode length below `threshold` and, unless `length_only` (the
+    paper's figure), mean return > 0 (the right box, not the wrong one); None if never. An evaluation at a
+    switch belongs to the segment before it (see segment_of)."""
+    ran = segment_of(last_step, steps_per_task, num_segments) + 1 if last_step > 0 else 0
+    result = [None] * ran
+    for step, mean_return, length, completed in zip(history["eval_steps"], history["eval_returns"],
+                                                    history["eval_lengths"], history["eval_episodes"]):
+        segment = segment_of(step, steps_per_task, num_segments)
+        good = completed > 0 and length < threshold and (length_only or mean_return > 0)
+        if segment < ran and result[segment] is None and good:
             result[segment] = step - segment * steps_per_task
     return result
 
@@ -339,35 +429,106 @@ def write_summary(path, summary):
     path.write_text(json.dumps(summary, indent=2, default=str))
 
 
+def save_checkpoint(path, state):
+    """torch.save to a temporary file, then an atomic rename: a crash mid-write keeps the previous checkpoint."""
+    tmp = path.with_name(path.name + ".tmp")
+    torch.save(state, tmp)
+    os.replace(tmp, path)
+
+
+def hms(seconds):
+    seconds = int(seconds)
+    return f"{seconds // 3600}:{seconds % 3600 // 60:02d}:{seconds % 60:02d}"
+
+
+class Progress:
+    """A progress line about every 10 s. Its rate (and the ETA) is measured over the last few minutes of the
+    current phase only: the random-action phase before learning starts runs many times faster than training."""
+
+    def __init__(self, total, learning_starts, step=0, interval=10.0):
+        self.total, self.learning_starts, self.interval, self.last = total, learning_starts, interval, time.time()
+        self.marks = deque([(self.last, step)], maxlen=30)  # (time, step), one per line: ~5 minutes
+
+    def line(self, step, last_return, now):
+        learning = step > self.learning_starts
+        if self.marks and (self.marks[0][1] > self.learning_starts) != learning:
+            self.marks.clear()  # a new phase: its rate starts from here
+        self.marks.append((now, step))
+        (t0, s0), episode = self.marks[0], "-" if last_return is None else f"{last_return:.1f}"
+        rate = (step - s0) / (now - t0) if now > t0 else None
+        if rate is None or rate <= 0:
+            sps, eta = "-", "ETA -"
+        elif learning:
+            sps, eta = f"{rate:.0f}", f"ETA {hms((self.total - step) / rate)}"
+        else:
+            sps, eta = f"{rate:.0f}", f"learning starts in {hms((self.learning_starts - step) / rate)}"
+        return (f"{step}/{self.total} ({100 * step / self.total:.1f}%) SPS {sps} {eta} "
+                f"last episodic return {episode}")
+
+    def __call__(self, step, last_return):
+        now = time.time()
+        if now - self.last >= self.interval:
+            self.last = now
+            print(self.line(step, last_return, now), file=sys.stderr, flush=True)
+
+
 if __name__ == "__main__":
     args = tyro.cli(Args)
+    checkpoint = None
+    if args.resume is not None:  # continue that run with its own arguments
+        run_dir = Path(args.resume)
+        if (run_dir / "summary.json").is_file() and json.loads((run_dir / "summary.json").read_text())["status"] == "ok":
+            fail(f"--resume {args.resume}: that run has already finished")
+        if not (run_dir / "checkpoint.pt").is_file():
+            fail(f"--resume {args.resume}: no checkpoint.pt in that folder")
+        checkpoint = torch.load(run_dir / "checkpoint.pt", weights_only=False)
+        args = Args(**{**checkpoint["args"], "progress": args.progress, "resume": args.resume})
     if args.total_timesteps is None:
         args.total_timesteps = len(args.tasks) * args.steps_per_task
-    validate(args)
-    run_name = f"{args.env_id}__{args.exp_name}__{args.seed}__{int(time.time())}"
-    run_dir = Path(args.runs_dir) / run_name
-    writer = SummaryWriter(str(run_dir))
-    writer.add_text(
-        "hyperparameters",
-        "|param|value|\n|-|-|\n%s" % ("\n".join([f"|{key}|{value}|" for key, value in vars(args).items()])),
-    )
+    try:
+        validate(args)
+    except ValueError as e:
+        fail(e)
+    run_name = checkpoint["run_name"] if checkpoint else f"{args.env_id}__{args.exp_name}__{args.seed}__{int(time.time())}"
+    run_dir = Path(args.resume) if checkpoint else Path(args.runs_dir) / run_name
+    if args.track:
+        import wandb
+
+        wandb.init(project=args.wandb_project_name, entity=args.wandb_entity, sync_tensorboard=True,
+                   config=vars(args), name=run_name, id=run_name, resume="allow", save_code=True)
+    # a resumed run drops what the interrupted one logged after its checkpoint
+    writer = SummaryWriter(str(run_dir), purge_step=checkpoint["loop"]["global_step"] + 1 if checkpoint else None)
+    if not checkpoint:
+        writer.add_text("hyperparameters", "|param|value|\n|-|-|\n%s" % (
+            "\n".join([f"|{key}|{value}|" for key, value in vars(args).items()])))
 
     random.seed(args.seed)
     np.random.seed(args.seed)
     torch.manual_seed(args.seed)
+    if args.torch_deterministic:
+        os.environ.setdefault("CUBLAS_WORKSPACE_CONFIG", ":4096:8")  # cuBLAS reproducibility; before CUDA starts
     torch.backends.cudnn.deterministic = args.torch_deterministic
+    torch.use_deterministic_algorithms(args.torch_deterministic)
     device = torch.device("cuda" if torch.cuda.is_available() and args.cuda else "cpu")
 
-    status, error, env, eval_env = "ok", None, None, None
-    global_step, start_time, eval_time = 0, time.time(), 0.0
-    eval_steps, eval_returns, eval_lengths, eval_episodes, eval_tasks = [], [], [], [], []
+    history = dict(eval_steps=[], eval_returns=[], eval_lengths=[], eval_episodes=[], eval_tasks=[])
+    losses, status, error, env, eval_env = {}, "ok", None, None, None
+    global_step, n_updates, eval_time, last_return, start_step = 0, 0, 0.0, None, 0
+    start_time, stop_requested = time.time(), False
+
+    def request_stop(signum, frame):
+        global stop_requested
+        stop_requested = True
+        signal.signal(signal.SIGINT, signal.default_int_handler)  # a second Ctrl-C stops at once
+        print("\nstopping at the end of this episode (Ctrl-C again to stop now)", file=sys.stderr, flush=True)
+
+    signal.signal(signal.SIGINT, request_stop)
     try:
         env_kwargs = dict(tasks=args.tasks, steps_per_task=args.steps_per_task, max_slip=args.max_slip,
                           obs_size=args.obs_size, max_episode_steps=args.max_episode_steps)
         env = envs.make_env(args.env_id, args.drift, args.severity, args.seed, **env_kwargs)
         eval_env = envs.make_env(args.env_id, args.drift, args.severity, args.seed + 100, **env_kwargs)
         env.action_space.seed(args.seed)
-        eval_env.reset(seed=args.seed + 100)
         obs_shape, n_actions = env.observation_space.shape, env.action_space.n
 
         sf_network = SFNetwork(obs_shape, n_actions, args.feature_dim, args.hidden_dim).to(device)
@@ -376,14 +537,51 @@ if __name__ == "__main__":
         w = torch.rand(args.feature_dim, device=device)  # the authors' init: uniform [0, 1)^d, unit norm
         w = nn.Parameter(w / w.norm())
         w_optimizer = torch.optim.Adam([w], lr=args.w_learning_rate)
-
         rb = ReplayBuffer(args.buffer_size, obs_shape, args.n_step, args.gamma, np.random.default_rng(args.seed))
         eval_rng = np.random.default_rng(args.seed + 100)
-        obs, info = env.reset(seed=args.seed)
-        rb.start_episode(obs)
-        episode_return, episode_length, last_return, n_updates = 0.0, 0, float("nan"), 0
-        start_time, last_print = time.time(), time.time()
-        for global_step in range(1, args.total_timesteps + 1):
+        stateful = dict(sf_network=sf_network, target_network=target_network, optimizer=optimizer,
+                        w_optimizer=w_optimizer, rb=rb)
+
+        sizes = [f"obs {args.obs_size}x{args.obs_size}", f"feature {args.feature_dim}, hidden {args.hidden_dim}",
+                 f"batch {args.batch_size}"]
+        print(f"{args.exp_name}: {args.env_id}, drift {args.drift} ({args.severity}), seed {args.seed}, device {device}, "
+              f"{', '.join(sizes)}, {args.total_timesteps} steps; run folder {run_dir}", file=sys.stderr, flush=True)
+        if device.type == "cpu" and args.obs_size * args.batch_size >= 84 * 32:  # the paper's sizes
+            x, tic = torch.zeros((args.batch_size, *obs_shape), dtype=torch.uint8), time.time()
+            for _ in range(3):
+                sf_network(x, w.detach()).sum().backward()
+            sf_network.zero_grad()  # ~2 such passes an update (the online and the target network) plus acting
+            updates = (args.total_timesteps - args.learning_starts) / args.train_frequency
+            estimate = (time.time() - tic) / 3 * 2 * updates + 2e-3 * args.total_timesteps  # ~2 ms an env step
+            print(f"warning: paper-scale networks on the CPU: roughly {hms(estimate)} for {args.total_timesteps} "
+                  f"steps; for a CPU run try --obs-size 16 --batch-size 8 (see the docstring)", file=sys.stderr)
+
+        if checkpoint:  # everything as it was at the end of the checkpoint's step; the env resets from there
+            for name, obj in stateful.items():
+                obj.load_state_dict(checkpoint[name])
+            w.data.copy_(checkpoint["w"])
+            env.unwrapped.load_state_dict(checkpoint["env"])
+            eval_env.unwrapped.load_state_dict(checkpoint["eval_env"])
+            (start_step, n_updates, last_return, history, losses, eval_time, elapsed) = (
+                checkpoint["loop"][k] for k in ("global_step", "n_updates", "last_return", "history", "losses",
+                                                "eval_time", "elapsed"))
+            start_time, rng = time.time() - elapsed, checkpoint["rng"]
+            random.setstate(rng["python"])
+            np.random.set_state(rng["numpy"])
+            torch.set_rng_state(rng["torch"])
+            if rng["cuda"] is not None:
+                torch.cuda.set_rng_state_all(rng["cuda"])
+            eval_rng.bit_generator.state = rng["eval"]
+            obs, info = env.reset()  # the frame the memory already holds as this episode's first
+        else:
+            obs, info = env.reset(seed=args.seed)
+            eval_env.reset(seed=args.seed + 100)
+            rb.start_episode(obs)
+        every = args.checkpoint_frequency or math.inf  # a checkpoint at the first episode end after each multiple
+        next_checkpoint = (start_step // every + 1) * every
+        episode_return, episode_length, checkpoint_due = 0.0, 0, False
+        progress = Progress(args.total_timesteps, args.learning_starts, start_step)
+        for global_step in range(start_step + 1, args.total_timesteps + 1):
             # ALGO LOGIC: put action logic here: epsilon-greedy with Q(s, a, w) = psi(s, a, w)^T w
             epsilon = linear_schedule(args.start_e, args.end_e, args.exploration_steps, global_step - 1)
             if random.random() < epsilon:
@@ -404,6 +602,9 @@ if __name__ == "__main__":
                 writer.add_scalar("drift/value", info["drift"], global_step)
                 writer.add_scalar("charts/task", info["task"], global_step)
                 last_return, episode_return, episode_length = episode_return, 0.0, 0
+                checkpoint_due = stop_requested or global_step >= next_checkpoint
+                if checkpoint_due:
+                    env_state = env.unwrapped.state_dict()  # before the reset: a resumed run resets from here
                 obs, info = env.reset()
                 rb.start_episode(obs)
             else:
@@ -415,44 +616,21 @@ if __name__ == "__main__":
             # ALGO LOGIC: training
             if global_step > args.learning_starts:
                 if global_step % args.train_frequency == 0:
-                    data = rb.sample(args.batch_size)
-                    observations = torch.as_tensor(data.observations, device=device)
-                    actions = torch.as_tensor(data.actions, device=device)
-                    rewards = torch.as_tensor(data.rewards, device=device)
-                    next_observations = torch.as_tensor(data.next_observations, device=device)
-                    returns = torch.as_tensor(data.returns, device=device)
-                    bootstrap_observations = torch.as_tensor(data.bootstrap_observations, device=device)
-                    discounts = torch.as_tensor(data.discounts, device=device)
-                    task = w.detach()  # L_psi trains psi only: w is a constant in it (input and readout)
-                    with torch.no_grad():  # double Q: the online network picks a', the target network rates it
-                        next_actions = sf_network(bootstrap_observations, task).argmax(1, keepdim=True)
-                        target_q = target_network(bootstrap_observations, task).gather(1, next_actions).squeeze(1)
-                        td_target = returns + discounts * target_q
-                    old_val = sf_network(observations, task).gather(1, actions[:, None]).squeeze(1)
-                    loss = 0.5 * F.mse_loss(td_target, old_val)  # L_psi, Eq. 6
-
-                    optimizer.zero_grad()
-                    loss.backward()
-                    optimizer.step()
-
-                    # L_w, Eq. 5: one-step reward regression on the stop-gradient basis features of S_{t+1}
-                    phi = sf_network.features(next_observations)
-                    reward_loss = 0.5 * ((rewards - phi @ w) ** 2).mean()
-                    w_optimizer.zero_grad()
-                    reward_loss.backward()
-                    w_optimizer.step()
+                    data = Batch(*(torch.as_tensor(x, device=device) for x in rb.sample(args.batch_size)))
                     n_updates += 1
+                    next_q_value = td_target(data, sf_network, target_network, w.detach())
+                    old_val, td_loss = update_sf(data, next_q_value, sf_network, w, optimizer)
+                    reward_loss = update_w(data, sf_network, w, w_optimizer)
 
                     if n_updates % 100 == 0:
-                        losses = {"td_loss": loss, "reward_loss": reward_loss}
-                        for name, value in losses.items():
+                        logged = {"losses/td_loss": td_loss, "losses/q_values": old_val.mean(),
+                                  "losses/reward_loss": reward_loss, "sf/w_norm": w.detach().norm()}
+                        for tag, value in logged.items():
                             if not torch.isfinite(value):
-                                raise RuntimeError(f"non-finite {name} at step {global_step}: {value.item()}")
+                                raise RuntimeError(f"non-finite {tag} at step {global_step}: {value.item()}")
+                            losses[tag] = value.item()
+                            writer.add_scalar(tag, losses[tag], global_step)
                         sps = int(global_step / (time.time() - start_time - eval_time))
-                        writer.add_scalar("losses/td_loss", loss.item(), global_step)
-                        writer.add_scalar("losses/q_values", old_val.mean().item(), global_step)
-                        writer.add_scalar("losses/reward_loss", reward_loss.item(), global_step)
-                        writer.add_scalar("sf/w_norm", w.norm().item(), global_step)
                         writer.add_scalar("charts/epsilon", epsilon, global_step)
                         writer.add_scalar("charts/SPS", sps, global_step)
 
@@ -460,47 +638,69 @@ if __name__ == "__main__":
                 if global_step % args.target_network_frequency == 0:
                     target_network.load_state_dict(sf_network.state_dict())
 
-            # evaluation on the current task and slip value, every eval_frequency steps and at the end
+            # evaluation on the current slip value and the task of the segment trained on, every eval_frequency
+            # steps and at the end
             if global_step % args.eval_frequency == 0 or global_step == args.total_timesteps:
                 eval_start = time.time()
-                mean_return, mean_length, completed, task = evaluate(
-                    lambda x: sf_network(x, w), eval_env, env, args.eval_steps, args.eval_epsilon, eval_rng, device)
-                eval_steps.append(global_step)
-                eval_returns.append(mean_return)
-                eval_lengths.append(mean_length)
-                eval_episodes.append(completed)
-                eval_tasks.append(task)
+                task = args.tasks[segment_of(global_step, args.steps_per_task, len(args.tasks))]
+                mean_return, mean_length, completed = evaluate(
+                    lambda x: sf_network(x, w), eval_env, env, task, args.eval_steps, args.eval_epsilon, eval_rng, device)
+                for key, value in zip(history, (global_step, mean_return, mean_length, completed, task)):
+                    history[key].append(value)
                 writer.add_scalar("eval/episodic_return", mean_return, global_step)
                 writer.add_scalar("eval/episodic_length", mean_length, global_step)
-                writer.add_scalar("eval/auc", float(np.trapezoid(eval_returns, eval_steps)), global_step)
+                writer.add_scalar("eval/auc", float(np.trapezoid(history["eval_returns"], history["eval_steps"])),
+                                  global_step)
                 eval_time += time.time() - eval_start
 
-            if args.progress and time.time() - last_print > 10:
-                last_print, elapsed = time.time(), time.time() - start_time
-                eta = int((args.total_timesteps - global_step) * elapsed / global_step)
-                print(f"{global_step}/{args.total_timesteps} ({100 * global_step / args.total_timesteps:.1f}%) "
-                      f"SPS {global_step / elapsed:.0f} ETA {eta // 3600}:{eta % 3600 // 60:02d}:{eta % 60:02d} "
-                      f"last episodic return {last_return:.1f}", file=sys.stderr, flush=True)
+            if checkpoint_due:  # the end of a step at which an episode ended: a resumed run continues from here
+                writer.flush()  # what was logged up to here is kept; a resumed run purges only later steps
+                save_checkpoint(run_dir / "checkpoint.pt", dict(
+                    args=dataclasses.asdict(args), run_name=run_name, **{k: v.state_dict() for k, v in stateful.items()},
+                    env=env_state, eval_env=eval_env.unwrapped.state_dict(), w=w.detach().clone(),
+                    rng=dict(python=random.getstate(), numpy=np.random.get_state(), torch=torch.get_rng_state(),
+                             cuda=torch.cuda.get_rng_state_all() if device.type == "cuda" else None,
+                             eval=eval_rng.bit_generator.state),
+                    loop=dict(global_step=global_step, n_updates=n_updates, last_return=last_return, history=history,
+                              losses=losses, eval_time=eval_time, elapsed=time.time() - start_time)))
+                next_checkpoint = (global_step // every + 1) * every
+                checkpoint_due = False
+                if stop_requested:
+                    status = "interrupted"
+                    break
+            if args.progress:
+                progress(global_step, last_return)
 
-        if args.save_model:
-            model = {"sf_network": sf_network.state_dict(), "w": w.detach().cpu()}
+        if args.save_model and status == "ok":  # the live parameters (a copy: no view into anything larger)
+            model = {"sf_network": {k: v.clone() for k, v in sf_network.state_dict().items()}, "w": w.detach().clone()}
             torch.save(model, run_dir / f"{args.exp_name}.pt")
-            print(f"model saved to {run_dir / f'{args.exp_name}.pt'}")
-    except BaseException as e:  # also KeyboardInterrupt: the summary below records the failure
+            print(f"model saved to {run_dir / f'{args.exp_name}.pt'}", file=sys.stderr)
+    except KeyboardInterrupt:  # a second Ctrl-C: stop now; the last checkpoint (if any) stays
+        status = "interrupted"
+    except BaseException as e:
         status, error = "failed", f"{type(e).__name__}: {e}"
         raise
     finally:
         wall_time = time.time() - start_time
+        eval_returns, eval_steps = history["eval_returns"], history["eval_steps"]
+        thresholds = {f"steps_to_threshold{suffix}": steps_to_threshold(
+            history, args.steps_per_task, len(args.tasks), global_step, args.good_episode_length, length_only)
+            for suffix, length_only in (("", False), ("_length", True))}
         write_summary(run_dir / "summary.json", dict(
             status=status, error=error, final_eval_return=eval_returns[-1] if eval_returns else None,
             auc=float(np.trapezoid(eval_returns, eval_steps)) if eval_returns else None,
             sps=global_step / max(wall_time - eval_time, 1e-9), wall_time_s=wall_time, eval_time_s=eval_time,
-            global_step=global_step, physics_errors=0, eval_steps=eval_steps, eval_returns=eval_returns,
-            eval_lengths=eval_lengths, eval_episodes=eval_episodes, eval_tasks=eval_tasks,
-            steps_to_threshold=steps_to_threshold(eval_steps, eval_lengths, eval_episodes, args.steps_per_task,
-                                                  len(args.tasks), args.good_episode_length),
-            args=dataclasses.asdict(args)))
+            global_step=global_step, n_updates=n_updates, device=str(device), losses=losses, physics_errors=0,
+            **history, **thresholds, args=dataclasses.asdict(args)))
         writer.close()
         for opened in (env, eval_env):
             if opened is not None:
                 opened.close()
+    if status == "interrupted":
+        where = (f"resume with: python {sys.argv[0]} --resume {run_dir}" if (run_dir / "checkpoint.pt").is_file()
+                 else "no checkpoint was written yet")
+        print(f"interrupted at step {global_step}; {where}", file=sys.stderr)
+        sys.exit(130)
+    (run_dir / "checkpoint.pt").unlink(missing_ok=True)  # finished: nothing to resume
+    final = "-" if not history["eval_returns"] else f"{history['eval_returns'][-1]:.1f}"
+    print(f"done: final eval return {final}; summary in {run_dir / 'summary.json'}", file=sys.stderr)

@@ -1,7 +1,8 @@
 """Training throughput of the four-rooms agents: SPS of dqn_sf_sc.py (K = 9) against dqn_sf.py, and dqn.py's.
 
-The paper measured 344 FPS for SF+SC (K = 9) against 470 for SF (ratio 0.73, its FPS table); SPEC section 5's
-target for the stacked (K x N) consolidation step is a ratio >= 0.9. The scripts run as a user runs them, one
+The paper measured 344 FPS for SF+SC (K = 9) against 470 for SF (ratio 0.73, Appendix "Computational
+Complexity", four-rooms FPS table); this project's target for the stacked (K x N) consolidation step is a ratio
+>= 0.9 (docs/consolidation.md). The scripts run as a user runs them, one
 at a time, interleaved (dqn_sf, dqn_sf_sc, dqn, dqn_sf, ...) so that a change of machine load hits all of them,
 with one config: paper network and batch (84x84, batch 32, an update every 16 steps), epsilon fixed at 0.1 (the
 regime of 95 % of a paper run: a forward pass on most steps), learning from step 50 on. SPS is each run's
@@ -26,7 +27,8 @@ def run(script, cli, workdir):
     flags = ["--total-timesteps", str(cli.total_timesteps), "--steps-per-task", str(cli.total_timesteps),
              "--learning-starts", "50", "--start-e", "0.1", "--end-e", "0.1", "--eval-frequency",
              str(cli.total_timesteps), "--eval-steps", "1", "--obs-size", str(cli.obs_size), "--no-progress",
-             "--runs-dir", str(workdir), "--seed", "1", "--cuda" if cli.cuda else "--no-cuda"]
+             "--runs-dir", str(workdir), "--seed", "1", "--checkpoint-frequency", "0",
+             "--cuda" if cli.cuda else "--no-cuda"]
     if script.endswith("_sc"):
         flags += ["--num-consolidation-variables", "9"]
     env = {key: value for key, value in os.environ.items() if key != "PYTHONPATH"}

@@ -1,5 +1,6 @@
-"""Bytes per transition of the four-rooms pixel replay memory (algorithms/dqn*.py, SPEC section 7: "buffer 100k,
-uint8, each frame stored once"). Target: a 100,000-transition memory holds at most 2.3 GB.
+"""Bytes per transition of the four-rooms pixel replay memory (algorithms/dqn*.py; docs/fourrooms.md,
+"Implementation details": 100k slots, uint8, each frame stored once). Target: a 100,000-transition memory holds
+at most 2.3 GB.
 
 Allocates the real buffer (numpy commits the pages lazily, so this is fast and uses little RAM), sums the nbytes
 of all its arrays and divides by the capacity. Capacity counts slots (frames): every step's next frame is the

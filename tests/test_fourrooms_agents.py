@@ -1,18 +1,32 @@
-"""Tests for the four-rooms agents: algorithms/dqn.py, dqn_sc.py, dqn_sf.py, dqn_sf_sc.py (SPEC sections 3, 4, 7).
+"""Tests for the four-rooms agents: algorithms/dqn.py, dqn_sc.py, dqn_sf.py, dqn_sf_sc.py (docs/fourrooms.md).
 
 The pixel replay memory (each frame stored once, n-step returns computed at sampling) is checked against an
 independent reference built from the episode log, across terminal and truncated episode ends and the circular
-wrap; the scripts themselves run as a user runs them (`python algorithms/X.py ...`, no PYTHONPATH) at tiny sizes.
+wrap; each update (the double-Q target, which parameters each loss trains, the order of the gradient step and
+the consolidation step) against a hand computation on tiny networks; the metrics on hand-made evaluation
+histories. The `slow` tests run the scripts as a user runs them (`python algorithms/X.py ...`, no PYTHONPATH)
+at tiny sizes: smoke runs, determinism, resume after SIGKILL and after Ctrl-C, --save-model, bad input.
 """
+import collections
+import copy
+import importlib.util
 import inspect
-import json
+import io
 import math
-import subprocess
+import signal
 import sys
+import time
+import typing
 
 import numpy as np
 import pytest
-from util import ROOT, load_script, user_env
+import torch
+import torch.nn as nn
+import torch.nn.functional as F
+from util import load_script, run_dirs, run_script, scalars, start_script, summary
+
+import envs
+from consolidation import Consolidation
 
 SCRIPTS = ("dqn", "dqn_sc", "dqn_sf", "dqn_sf_sc")
 K = 9  # default number of consolidation variables
@@ -23,6 +37,9 @@ def dqn():
     return load_script("dqn")
 
 
+@pytest.fixture(scope="module")
+def dqn_sf():
+    return load_script("dqn_sf")
 # ----------------------------------------------------------------------------------------------------------
 # Replay memory
 # ----------------------------------------------------------------------------------------------------------
@@ -181,6 +198,41 @@ def test_add_needs_an_open_episode(dqn):
     with pytest.raises(RuntimeError):
         rb.start_episode(frame(1))
 
+@pytest.mark.parametrize("capacity", [9, 40])
+def test_replay_buffer_state_dict_round_trip(dqn, capacity):
+    """Every array, counter and the sampler's RNG survive torch.save / torch.load: the copy samples what the
+    original samples and stays equal to it as both go on (capacity 9: wrapped; 40: partly filled)."""
+    rng = np.random.default_rng(5)
+    rb = dqn.ReplayBuffer(capacity, (2,), n_step=3, gamma=0.9, rng=np.random.default_rng(1))
+    rec = Recorder(rb)
+    rec.start()
+    for _ in range(25):
+        rec.step(float(rng.integers(-1, 2)), terminated=rng.random() < 0.1)
+        if rec.episodes[-1]["ended"]:
+            rec.start()
+    rb.sample(4)  # the sampler's RNG has moved
+    buffer = io.BytesIO()
+    torch.save(rb.state_dict(), buffer)
+    buffer.seek(0)
+    copy_ = dqn.ReplayBuffer(capacity, (2,), n_step=3, gamma=0.9, rng=np.random.default_rng(99))
+    copy_.start_episode(frame(7))  # whatever it held before is replaced
+    copy_.load_state_dict(torch.load(buffer, weights_only=False))
+    for name in dqn.ReplayBuffer.ARRAYS:
+        assert np.array_equal(getattr(copy_, name), getattr(rb, name)), name
+    assert (copy_.frames_written, copy_.in_episode) == (rb.frames_written, rb.in_episode)
+    for step in range(12):  # the same steps into both: the same samples
+        if step:
+            for memory in (rb, copy_):
+                if memory.in_episode:
+                    memory.add(step % 4, 0.5, frame(500 + step), step % 5 == 0, False)
+                else:
+                    memory.start_episode(frame(600 + step))
+        a, b = rb.sample(8), copy_.sample(8)
+        for x, y in zip(a, b):
+            assert np.array_equal(x, y)
+    with pytest.raises(ValueError, match="capacity"):
+        dqn.ReplayBuffer(capacity + 1, (2,), 3, 0.9, np.random.default_rng(0)).load_state_dict(rb.state_dict())
+
 
 # ----------------------------------------------------------------------------------------------------------
 # Schedules and metrics
@@ -190,22 +242,269 @@ def test_epsilon_schedule(dqn):
     assert values == pytest.approx([1.0, 0.775, 0.55, 0.1, 0.1])
 
 
-def test_steps_to_threshold(dqn):
-    steps = [100, 200, 300, 400, 500, 600, 700, 800]
-    lengths = [3000, 900, 800, 1200, 1500, 999, 500, 4000]
-    completed = [1, 1, 1, 1, 1, 0, 2, 1]
-    # segments of 200: evals at 200 and 400 open segments 1 and 2; eval 600 (no completed episode) does not count
-    assert dqn.steps_to_threshold(steps, lengths, completed, 200, 4, 1000) == [None, 0, None, 100]
+def test_an_evaluation_at_a_switch_belongs_to_the_segment_before_it(dqn):
+    assert [dqn.segment_of(s, 200, 4) for s in (1, 199, 200, 201, 400, 401, 800, 1000)] == [0, 0, 0, 1, 1, 2, 3, 3]
+
+
+HISTORY = dict(  # segments of 200 steps; evaluations at 200, 400, ... are the last of the segment before
+    eval_steps=[100, 200, 300, 400, 500, 600, 700, 800],
+    eval_returns=[1.0, 1.0, -1.0, 1.0, 1.0, 1.0, 0.5, 1.0],
+    eval_lengths=[3000, 900, 800, 1200, 1500, 999, 500, 4000],
+    eval_episodes=[1, 1, 1, 1, 1, 0, 2, 1])
+
+
+def test_steps_to_threshold_needs_the_right_box(dqn):
+    # segment 0: 200 is its own (not 0 steps into segment 1); segment 1: 300 is short but reached the wrong
+    # box (return -1), 400 is too long; segment 2: 600 completed no episode; segment 3: 700 -> 100
+    assert dqn.steps_to_threshold(HISTORY, 200, 4, 800, 1000) == [200, None, None, 100]
+
+
+def test_steps_to_threshold_length_only_is_the_papers_figure(dqn):
+    assert dqn.steps_to_threshold(HISTORY, 200, 4, 800, 1000, length_only=True) == [200, 100, None, 100]
+
+
+def test_steps_to_threshold_has_an_entry_per_segment_that_ran(dqn):
+    ran = {key: values[:5] for key, values in HISTORY.items()}  # stopped at step 500, in segment 2
+    assert dqn.steps_to_threshold(ran, 200, 4, 500, 1000, length_only=True) == [200, 100, None]
+    assert dqn.steps_to_threshold(ran, 200, 4, 400, 1000) == [200, None]
+    assert dqn.steps_to_threshold({key: [] for key in HISTORY}, 200, 4, 0, 1000) == []
+    assert dqn.steps_to_threshold(HISTORY, 200, 1, 800, 1000) == [200]  # one task: one segment, however long
+
+
+def test_progress_line_uses_the_rate_of_the_current_phase(dqn):
+    progress = dqn.Progress(total=10_000, learning_starts=1000, step=0)
+    t0 = progress.last
+    line = progress.line(500, None, t0 + 1)  # random actions at 500 steps/s
+    assert "SPS 500 learning starts in 0:00:01 " in line and line.endswith("last episodic return -")
+    assert "nan" not in line
+    progress.line(1000, -1.0, t0 + 2)
+    assert "SPS - ETA -" in progress.line(1100, -1.0, t0 + 12)  # learning: its rate is not known yet
+    line = progress.line(1200, 1.0, t0 + 22)  # 10 steps/s: 8800 steps left, 0:14:40
+    assert line == "1200/10000 (12.0%) SPS 10 ETA 0:14:40 last episodic return 1.0"
+
+
+# ----------------------------------------------------------------------------------------------------------
+# Updates against hand computations (tiny networks, batches of tensors)
+# ----------------------------------------------------------------------------------------------------------
+OBS, ACTIONS, B = (8, 8, 3), 4, 32
+
+
+def tiny_batch(module, seed):
+    g = torch.Generator().manual_seed(seed)
+
+    def pixels():
+        return torch.randint(0, 256, (B, *OBS), generator=g, dtype=torch.uint8)
+
+    discounts = torch.tensor([0.9, 0.0, 0.81, 0.729] * (B // 4))  # some terminal windows: no bootstrap
+    return module.Batch(pixels(), torch.randint(0, ACTIONS, (B,), generator=g), torch.randn(B, generator=g), pixels(),
+                        torch.randn(B, generator=g), pixels(), discounts)
+
+
+def perturbed(net, seed):
+    """A copy of `net` with other weights, so that its argmax differs from the online network's."""
+    target = copy.deepcopy(net)
+    g = torch.Generator().manual_seed(seed)
+    with torch.no_grad():
+        for p in target.parameters():
+            p.add_(torch.randn(p.shape, generator=g) * 0.3)
+    return target
+
+
+def tiny_q(module):
+    torch.manual_seed(0)
+    return module.QNetwork(OBS, ACTIONS, 8, 16, 2)
+
+
+def tiny_sf(module):
+    torch.manual_seed(0)
+    return module.SFNetwork(OBS, ACTIONS, 8, 16), nn.Parameter(F.normalize(torch.rand(8), dim=0))
+
+
+def check_double_q(target, online_q, target_q, data):
+    """target == R + gamma^k Q_target(s_{t+k}, argmax_a Q(s_{t+k}, a)), which a plain max target is not."""
+    picked = target_q.gather(1, online_q.argmax(1, keepdim=True)).squeeze(1)
+    double_q = data.returns + data.discounts * picked
+    plain_max = data.returns + data.discounts * target_q.max(1).values
+    assert (double_q - plain_max).abs().max() > 1e-3, "the test cannot tell double Q from a plain max"
+    torch.testing.assert_close(target, double_q)
+
+
+def test_dqn_td_target_is_double_q(dqn):
+    q = tiny_q(dqn)
+    target_network, data = perturbed(q, 1), tiny_batch(dqn, 2)
+    with torch.no_grad():
+        online_q, target_q = q(data.bootstrap_observations), target_network(data.bootstrap_observations)
+    check_double_q(dqn.td_target(data, q, target_network), online_q, target_q, data)
+
+
+def test_dqn_sf_td_target_is_double_q_through_psi_w(dqn_sf):
+    net, w = tiny_sf(dqn_sf)
+    target_network, data = perturbed(net, 1), tiny_batch(dqn_sf, 2)
+    with torch.no_grad():
+        online_q = torch.einsum("bad,d->ba", net.sf(data.bootstrap_observations, w), w)
+        target_q = torch.einsum("bad,d->ba", target_network.sf(data.bootstrap_observations, w), w)
+    check_double_q(dqn_sf.td_target(data, net, target_network, w.detach()), online_q, target_q, data)
+
+
+def test_update_q_takes_one_step_on_half_the_squared_td_error(dqn):
+    """loss = 0.5 mean (y - Q(s_t, a_t))^2 (Eq. 6's convention, also what is logged); with plain SGD the step
+    is -lr times the hand gradient of that loss."""
+    q, data, y = tiny_q(dqn), tiny_batch(dqn, 3), torch.randn(B)
+    hand = copy.deepcopy(q)
+    chosen = hand(data.observations)[torch.arange(B), data.actions]
+    hand_loss = 0.5 * ((y - chosen) ** 2).mean()
+    grads = torch.autograd.grad(hand_loss, list(hand.parameters()))
+    before = [p.detach().clone() for p in q.parameters()]
+    old_val, td_loss = dqn.update_q(data, y, q, torch.optim.SGD(q.parameters(), lr=0.1))
+    torch.testing.assert_close(td_loss, hand_loss.detach())
+    torch.testing.assert_close(old_val, chosen.detach())
+    for p, p0, g in zip(q.parameters(), before, grads):
+        torch.testing.assert_close(p.detach(), p0 - 0.1 * g)
+
+
+def test_sf_losses_train_only_their_own_parameters(dqn_sf):
+    """Every gradient that reaches a parameter, recorded by hooks: the SF network gets L_psi's (once; none from
+    L_w, whose phi_bar is a stop-gradient) and w gets L_w's (once; none from L_psi, where w is a constant)."""
+    net, w = tiny_sf(dqn_sf)
+    data, y = tiny_batch(dqn_sf, 4), torch.randn(B)
+    hand = copy.deepcopy(net)
+    chosen = hand(data.observations, w.detach())[torch.arange(B), data.actions]
+    psi_grads = torch.autograd.grad(0.5 * ((y - chosen) ** 2).mean(), list(hand.parameters()))
+    seen = collections.defaultdict(list)
+    for name, p in [*net.named_parameters(), ("w", w)]:
+        p.register_hook(lambda g, name=name: seen[name].append(g.clone()))
+    w0 = w.detach().clone()
+
+    dqn_sf.update_sf(data, y, net, w, torch.optim.SGD(net.parameters(), lr=0.1))
+    reward_loss = dqn_sf.update_w(data, net, w, torch.optim.SGD([w], lr=0.1))
+
+    for (name, _), g in zip(net.named_parameters(), psi_grads):
+        assert len(seen[name]) == 1, f"{name} got {len(seen[name])} gradients (L_w leaks into phi?)"
+        torch.testing.assert_close(seen[name][0], g)
+    with torch.no_grad():  # L_w on the features of the network after its own step, w before its step
+        phi = F.normalize(net.encoder(data.next_observations), dim=1)
+        error = data.rewards - phi @ w0
+    assert len(seen["w"]) == 1, f"w got {len(seen['w'])} gradients (L_psi leaks into w?)"
+    torch.testing.assert_close(seen["w"][0], -(error[:, None] * phi).mean(0))
+    torch.testing.assert_close(reward_loss, 0.5 * (error**2).mean())
+    torch.testing.assert_close(w.detach(), w0 + 0.1 * (error[:, None] * phi).mean(0))
+
+
+def chain_tensors(consolidation):
+    """Every tensor of a consolidation's state, whatever its keys are called."""
+    return [v for _, v in sorted(consolidation.state_dict().items()) if torch.is_tensor(v)]
+
+
+@pytest.mark.parametrize("name", ["dqn_sc", "dqn_sf_sc"])
+def test_sc_consolidation_step_comes_right_after_the_optimizer_step(name):
+    """The script's update on one net against a hand sequence on a clone (Adam step, then the consolidation
+    step, Algorithm 1; for SF, L_w after both): the same live parameters and the same chain after 3 updates.
+    Consolidating before the gradient step gives other numbers."""
+    module = load_script(name)
+    sf = "sf" in name
+    nets = [tiny_sf(module) if sf else (tiny_q(module), None) for _ in range(2)]
+    state = []
+    for net, w in nets:
+        optimizers = [torch.optim.Adam(net.parameters(), lr=1e-2)] + ([torch.optim.Adam([w], lr=1e-2)] if sf else [])
+        state.append((net, w, optimizers, Consolidation(list(net.parameters()), 4)))
+    (net, w, (opt, *w_opt), cons), (hand, hand_w, (hand_opt, *hand_w_opt), hand_cons) = state
+    for step in range(3):
+        data, y = tiny_batch(module, 10 + step), torch.randn(B)
+        if sf:
+            module.update_sf(data, y, net, w, opt, cons)
+            module.update_w(data, net, w, w_opt[0])
+        else:
+            module.update_q(data, y, net, opt, cons)
+        chosen = (hand(data.observations, hand_w.detach()) if sf else hand(data.observations))
+        loss = 0.5 * F.mse_loss(chosen[torch.arange(B), data.actions], y)
+        hand_opt.zero_grad()
+        loss.backward()
+        hand_opt.step()
+        hand_cons.step()
+        if sf:
+            with torch.no_grad():
+                phi = F.normalize(hand.encoder(data.next_observations), dim=1)
+            reward_loss = 0.5 * ((data.rewards - phi @ hand_w) ** 2).mean()
+            hand_w_opt[0].zero_grad()
+            reward_loss.backward()
+            hand_w_opt[0].step()
+    for p, q in zip(net.parameters(), hand.parameters()):
+        torch.testing.assert_close(p, q)
+    for a, b in zip(chain_tensors(cons), chain_tensors(hand_cons)):
+        torch.testing.assert_close(a, b)
+    torch.testing.assert_close(cons.distances(), hand_cons.distances())
+    assert hand_cons.distances().max() > 0  # the chain has moved: the comparison means something
+
+
+# ----------------------------------------------------------------------------------------------------------
+# Arguments
+# ----------------------------------------------------------------------------------------------------------
+def tiny_args(module, **changes):
+    tiny = dict(total_timesteps=400, steps_per_task=200, learning_starts=50, train_frequency=2, batch_size=8,
+                buffer_size=1000, eval_frequency=200, eval_steps=50, obs_size=16)
+    return module.Args(**{**tiny, **changes})
+
+
+@pytest.mark.parametrize("name", SCRIPTS)
+def test_validate_refuses_what_cannot_work(name):
+    module = load_script(name)
+    module.validate(tiny_args(module))
+    bad = [(dict(batch_size=2000), "--batch-size .* <= --buffer-size"), (dict(checkpoint_frequency=-1), "checkpoint"),
+           (dict(tasks=(1, 3)), "--tasks"), (dict(tasks=()), "--tasks"), (dict(learning_starts=5), "learning-starts"),
+           (dict(learning_starts=400), "learning-starts"), (dict(env_id="cheetah"), "four rooms only"),
+           (dict(buffer_size=8, batch_size=8), "buffer-size"), (dict(eval_steps=0), "eval-steps"),
+           (dict(end_e=0.5, start_e=0.2), "epsilon"), (dict(obs_size=4), "obs-size")]
+    bad += [(dict(hidden_layers=-1), "hidden-layers")] if hasattr(module.Args, "hidden_layers") else []
+    bad += [(dict(num_consolidation_variables=1), "consolidation")] if name.endswith("_sc") else []
+    bad += [(dict(track=True), "pip install wandb")] if importlib.util.find_spec("wandb") is None else []
+    for changes, message in bad:
+        with pytest.raises(ValueError, match=message):
+            module.validate(tiny_args(module, **changes))
+
+
+@pytest.mark.parametrize("name", SCRIPTS)
+def test_drift_and_severity_choices_are_in_the_type(name):
+    hints = typing.get_type_hints(load_script(name).Args)
+    assert typing.get_args(hints["drift"]) == envs.DRIFTS
+    assert typing.get_args(hints["severity"]) == tuple(envs.SEVERITIES)
+
+
+@pytest.mark.parametrize("name", SCRIPTS)
+def test_wandb_is_imported_only_when_tracking(name):
+    source = inspect.getsource(load_script(name))
+    lines = [i for i, line in enumerate(source.splitlines()) if "import wandb" in line]
+    assert len(lines) == 1 and source.splitlines()[lines[0] - 1].strip() == "if args.track:"
+    assert "wandb" not in sys.modules or importlib.util.find_spec("wandb") is not None
+
+
+def test_sibling_update_functions_gain_only_the_consolidation(dqn, dqn_sf):
+    for base, method, update in ((dqn, "dqn_sc", "update_q"), (dqn_sf, "dqn_sf_sc", "update_sf")):
+        ours, theirs = inspect.signature(getattr(base, update)), inspect.signature(getattr(load_script(method), update))
+        assert list(theirs.parameters) == [*ours.parameters, "consolidation"]
 
 
 # ----------------------------------------------------------------------------------------------------------
 # The scripts, run as a user runs them
 # ----------------------------------------------------------------------------------------------------------
-TINY = ["--total-timesteps", "400", "--steps-per-task", "200", "--learning-starts", "50", "--train-frequency", "2",
-        "--batch-size", "8", "--buffer-size", "1000", "--eval-frequency", "200", "--eval-steps", "50",
-        "--obs-size", "16", "--no-progress"]  # 175 updates: losses are logged every 100
-SUMMARY_KEYS = {"status", "error", "final_eval_return", "auc", "sps", "wall_time_s", "global_step", "physics_errors",
-                "args", "eval_steps", "eval_returns", "eval_lengths", "steps_to_threshold"}
+def flags(**changes):
+    options = {"total-timesteps": 400, "steps-per-task": 200, "learning-starts": 50, "train-frequency": 2,
+               "batch-size": 8, "buffer-size": 1000, "eval-frequency": 200, "eval-steps": 50, "obs-size": 16,
+               **{key.replace("_", "-"): value for key, value in changes.items()}}
+    return [item for key, value in options.items() for item in (f"--{key}", str(value))] + ["--no-progress"]
+
+
+TINY = flags()  # 175 updates: losses are logged every 100
+# episodes of at most 50 steps, so that checkpoints (at the first episode end after every 100 steps) come often
+RESUMABLE = flags(total_timesteps=600, steps_per_task=300, max_episode_steps=50, checkpoint_frequency=100) + [
+    "--save-model"]
+SUMMARY_KEYS = {"status", "error", "final_eval_return", "auc", "sps", "wall_time_s", "global_step", "n_updates",
+                "device", "losses", "physics_errors", "args", "eval_steps", "eval_returns", "eval_lengths",
+                "eval_episodes", "eval_tasks", "steps_to_threshold", "steps_to_threshold_length"}
+NUMBERS = ("final_eval_return", "auc", "global_step", "n_updates", "eval_steps", "eval_returns", "eval_lengths",
+           "eval_episodes", "eval_tasks", "steps_to_threshold", "steps_to_threshold_length", "losses")
+CURVES = ("losses/td_loss", "losses/reward_loss", "losses/q_values", "sf/w_norm", "consolidation/u9_distance",
+          "charts/episodic_return", "drift/value", "eval/episodic_return")
+DRIFT_OF = dict(zip(SCRIPTS, ("periodic", "nonperiodic", "ou", "none")))  # test_envs.py checks each drift itself
 
 
 def expected_tags(name):
@@ -219,86 +518,177 @@ def expected_tags(name):
     return tags
 
 
-def start(name, cwd, *extra):
-    cwd.mkdir(parents=True, exist_ok=True)
-    return subprocess.Popen([sys.executable, str(ROOT / "algorithms" / f"{name}.py"), *TINY, *extra], cwd=cwd,
-                            env=user_env(), stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
-
-
-def finish(process, timeout=300):
+def finish(process, runs_dir, timeout=300):
+    """Wait for a started script; returns (exit status, output, its one run folder)."""
     output, _ = process.communicate(timeout=timeout)
-    return process.returncode, output
+    dirs = run_dirs(runs_dir)
+    assert len(dirs) == 1, (dirs, output[-3000:])
+    return process.returncode, output, dirs[0]
 
 
-def read_run(cwd):
-    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
-
-    (run,) = (cwd / "runs").iterdir()
-    summary = json.loads((run / "summary.json").read_text())
-    events = EventAccumulator(str(run), size_guidance={"scalars": 0})
-    events.Reload()
-    scalars = {tag: [(e.step, e.value) for e in events.Scalars(tag)] for tag in events.Tags()["scalars"]}
-    return summary, scalars
+def side_by_side(runs):
+    """Start every run of `runs` ({runs_dir: (script, flags)}) at once; {runs_dir: (status, output, run folder)}."""
+    processes = {runs_dir: start_script(script, args, runs_dir) for runs_dir, (script, args) in runs.items()}
+    return {runs_dir: finish(process, runs_dir) for runs_dir, process in processes.items()}
 
 
-DRIFTS = ("periodic", "nonperiodic", "ou", "none")
-DETERMINISM = "dqn_sf_sc"  # the script run twice with one seed (the most moving parts)
-_finished = {}  # (script, run) -> (summary, scalars), shared by the smoke and determinism tests
+@pytest.fixture(scope="module")
+def smoke(tmp_path_factory):
+    """Each script once, side by side, each under another drift kind."""
+    root = tmp_path_factory.mktemp("smoke")
+    done = side_by_side({root / name: (name, [*TINY, "--drift", DRIFT_OF[name]]) for name in SCRIPTS})
+    return {name: done[root / name] for name in SCRIPTS}
 
 
-def run_side_by_side(name, tmp_path, runs):
-    """Start every run of `runs` ({run: extra flags}) at once, wait, return {run: (summary, scalars)}."""
-    processes = {run: start(name, tmp_path / run, *extra) for run, extra in runs.items()}
-    for run, process in processes.items():
-        rc, output = finish(process)
-        assert rc == 0, f"{name} {' '.join(runs[run])} failed:\n{output[-3000:]}"
-        _finished[name, run] = read_run(tmp_path / run)
-    return {run: _finished[name, run] for run in runs}
+@pytest.fixture(scope="module")
+def reference(tmp_path_factory):
+    """Two uninterrupted dqn_sf_sc.py runs of RESUMABLE with one seed, side by side."""
+    root = tmp_path_factory.mktemp("reference")
+    done = side_by_side({root / run: ("dqn_sf_sc", RESUMABLE) for run in ("a", "b")})
+    for status, output, _ in done.values():
+        assert status == 0, output[-3000:]
+    return [done[root / run][2] for run in ("a", "b")]
 
 
+def assert_same_numbers(run, other):
+    first, second = summary(run), summary(other)
+    for key in NUMBERS:
+        assert first[key] == second[key], key
+    first, second = scalars(run), scalars(other)
+    for tag in CURVES:
+        assert first[tag] == second[tag], tag
+
+
+@pytest.mark.slow
 @pytest.mark.parametrize("name", SCRIPTS)
-def test_smoke_run_every_drift(name, tmp_path):
-    """Each drift kind, the runs side by side: exit 0, every TB scalar and summary key present and finite,
-    and the task schedule visible in charts/task (task 1 for steps <= 200, task 2 after)."""
-    runs = {drift: ("--drift", drift) for drift in DRIFTS}
-    if name == DETERMINISM:
-        runs["periodic_again"] = ("--drift", "periodic")  # for test_same_seed_same_numbers
-    for drift, (summary, scalars) in run_side_by_side(name, tmp_path, runs).items():
-        drift = drift.replace("_again", "")
-        assert SUMMARY_KEYS <= set(summary), SUMMARY_KEYS - set(summary)
-        assert summary["status"] == "ok" and summary["error"] is None and summary["physics_errors"] == 0
-        assert summary["global_step"] == 400 and summary["eval_steps"] == [200, 400]
-        assert summary["args"]["drift"] == drift
-        for key in ("final_eval_return", "auc", "sps", "wall_time_s"):
-            assert math.isfinite(summary[key]), (key, summary[key])
-        assert all(map(math.isfinite, summary["eval_returns"] + summary["eval_lengths"]))
-        assert len(summary["steps_to_threshold"]) == 4
-        missing = expected_tags(name) - set(scalars)
-        assert not missing, f"{name} --drift {drift}: missing TB scalars {sorted(missing)}"
-        for tag, values in scalars.items():
-            assert values and all(math.isfinite(v) for _, v in values), tag
-        task = dict(scalars["charts/task"])
-        assert {task[s] for s in task if s <= 200} == {1} and {task[s] for s in task if 200 < s <= 400} == {2}
-        slip = [v for _, v in scalars["drift/value"]]
-        assert all(0 <= p <= 0.45 for p in slip) and (drift != "none" or set(slip) == {0.0})
+def test_smoke_run(name, smoke):
+    """Exit 0, the start banner and the last line, every TB scalar and summary key present and finite, the task
+    schedule in charts/task, and the evaluation at the switch (step 200) on the task trained before it."""
+    status, output, run = smoke[name]
+    assert status == 0, output[-3000:]
+    assert f"{name}: fourrooms, drift {DRIFT_OF[name]} (severe), seed 1, device cpu, obs 16x16" in output
+    assert "Traceback" not in output and "nan" not in output
+    result = summary(run)
+    assert output.rstrip().splitlines()[-1] == (f"done: final eval return {result['final_eval_return']:.1f}; "
+                                                f"summary in {run / 'summary.json'}")
+    assert SUMMARY_KEYS <= set(result), SUMMARY_KEYS - set(result)
+    assert result["status"] == "ok" and result["error"] is None and result["device"] == "cpu"
+    assert result["global_step"] == 400 and result["eval_steps"] == [200, 400] and result["eval_tasks"] == [1, 2]
+    assert result["args"]["drift"] == DRIFT_OF[name]
+    for key in ("final_eval_return", "auc", "sps", "wall_time_s"):
+        assert math.isfinite(result[key]), (key, result[key])
+    assert all(map(math.isfinite, result["eval_returns"] + result["eval_lengths"] + list(result["losses"].values())))
+    assert set(result["losses"]) == {tag for tag in expected_tags(name) if tag.split("/")[0] in ("losses", "sf",
+                                                                                                 "consolidation")}
+    assert len(result["steps_to_threshold"]) == len(result["steps_to_threshold_length"]) == 2  # 2 segments ran
+    assert not (run / "checkpoint.pt").exists()  # finished: nothing to resume
+    tags = scalars(run)
+    missing = expected_tags(name) - set(tags)
+    assert not missing, f"{name}: missing TB scalars {sorted(missing)}"
+    for tag, values in tags.items():
+        assert values and all(math.isfinite(v) for _, v in values), tag
+    task = dict(tags["charts/task"])
+    assert {task[s] for s in task if s <= 200} == {1} and {task[s] for s in task if 200 < s <= 400} == {2}
+    slip = [v for _, v in tags["drift/value"]]
+    assert all(0 <= p <= 0.45 for p in slip) and (DRIFT_OF[name] != "none" or set(slip) == {0.0})
 
 
-def test_same_seed_same_numbers(tmp_path):
-    """dqn_sf_sc.py twice with one seed: identical summary numbers and identical loss curves (the two runs
-    of the smoke test, or two new ones when this test runs alone)."""
-    if (DETERMINISM, "periodic_again") not in _finished:
-        run_side_by_side(DETERMINISM, tmp_path, {"periodic": ("--drift", "periodic"),
-                                                 "periodic_again": ("--drift", "periodic")})
-    (s1, t1), (s2, t2) = _finished[DETERMINISM, "periodic"], _finished[DETERMINISM, "periodic_again"]
-    for key in ("final_eval_return", "auc", "eval_returns", "eval_lengths", "eval_steps", "steps_to_threshold"):
-        assert s1[key] == s2[key], key
-    for tag in ("losses/td_loss", "losses/reward_loss", "losses/q_values", "sf/w_norm", "consolidation/u9_distance",
-                "charts/episodic_return", "drift/value"):
-        assert t1[tag] == t2[tag], tag
+@pytest.mark.slow
+def test_same_seed_same_numbers(reference):
+    """dqn_sf_sc.py twice with one seed: identical summary numbers and identical curves."""
+    assert_same_numbers(*reference)
 
 
-def test_invalid_flag_fails_before_any_work(tmp_path):
-    result = subprocess.run([sys.executable, str(ROOT / "algorithms" / "dqn.py"), "--drift", "sideways"],
-                            cwd=tmp_path, env=user_env(), capture_output=True, text=True, timeout=120)
-    assert result.returncode != 0 and "valid: periodic, nonperiodic, ou, none" in result.stderr
-    assert not (tmp_path / "runs").exists()
+def wait_for(path, process, timeout=120):
+    start = time.time()
+    while not path.exists():
+        assert process.poll() is None, process.communicate()[0][-3000:]
+        assert time.time() - start < timeout, f"no {path} after {timeout} s"
+        time.sleep(0.02)
+
+
+@pytest.mark.slow
+def test_resume_after_sigkill_ends_with_the_same_numbers(reference, tmp_path):
+    """A run killed (SIGKILL) after its first checkpoint, resumed with --resume, ends exactly as the uninterrupted
+    run: eval returns and lengths, steps to threshold, losses, chain distances, and the TensorBoard curves (what
+    the killed run logged after its checkpoint is purged)."""
+    process = start_script("dqn_sf_sc", RESUMABLE, tmp_path)
+    while not run_dirs(tmp_path):
+        time.sleep(0.02)
+    (run,) = run_dirs(tmp_path)
+    wait_for(run / "checkpoint.pt", process)
+    process.kill()
+    process.communicate()
+    assert not (run / "summary.json").exists(), "the run finished before it was killed"
+    assert torch.load(run / "checkpoint.pt", weights_only=False)["loop"]["global_step"] < 600
+    proc, dirs = run_script("dqn_sf_sc", ["--resume", run], tmp_path / "elsewhere")
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    assert dirs == [] and summary(run)["status"] == "ok"  # the run continues in its own folder
+    assert_same_numbers(run, reference[0])
+    proc, _ = run_script("dqn_sf_sc", ["--resume", run], tmp_path / "elsewhere")
+    assert proc.returncode == 2 and proc.stderr.strip().splitlines() == [
+        f"error: --resume {run}: that run has already finished"]
+
+
+@pytest.mark.slow
+def test_ctrl_c_checkpoints_and_exits_130_and_the_run_resumes(reference, tmp_path):
+    process = start_script("dqn_sf_sc", RESUMABLE, tmp_path)
+    while not run_dirs(tmp_path):
+        time.sleep(0.02)
+    (run,) = run_dirs(tmp_path)
+    wait_for(run / "checkpoint.pt", process)
+    process.send_signal(signal.SIGINT)
+    output, _ = process.communicate(timeout=120)
+    assert process.returncode == 130, output[-3000:]
+    assert "Traceback" not in output and "stopping at the end of this episode (Ctrl-C again to stop now)" in output
+    step = torch.load(run / "checkpoint.pt", weights_only=False)["loop"]["global_step"]
+    assert output.rstrip().splitlines()[-1] == (f"interrupted at step {step}; resume with: python "
+                                                f"algorithms/dqn_sf_sc.py --resume {run}")
+    result = summary(run)
+    assert result["status"] == "interrupted" and result["global_step"] == step < 600
+    assert len(result["steps_to_threshold"]) == (1 if step <= 300 else 2)
+    proc, _ = run_script("dqn_sf_sc", ["--resume", run], tmp_path)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    assert_same_numbers(run, reference[0])
+
+
+@pytest.mark.slow
+def test_save_model_writes_the_live_parameters_only(dqn_sf, reference):
+    """dqn_sf_sc.py --save-model: the SF network's parameters and w, about 4 bytes a live parameter (the chain,
+    K times as large, is only in checkpoints)."""
+    path = reference[0] / "dqn_sf_sc.pt"
+    model = torch.load(path, weights_only=True)
+    assert set(model) == {"sf_network", "w"}
+    live = dqn_sf.SFNetwork((16, 16, 3), 4, 128, 256).state_dict()
+    assert {k: v.shape for k, v in model["sf_network"].items()} == {k: v.shape for k, v in live.items()}
+    assert model["w"].shape == (128,)
+    count = sum(v.numel() for v in live.values()) + 128
+    assert count * 4 <= path.stat().st_size < count * 4 * 1.02 + 20_000, (path.stat().st_size, count * 4)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("extra, message", [
+    (["--batch-size", "2000"], "error: --batch-size (2000) must be <= --buffer-size (1000)"),
+    (["--resume", "no/such/run"], "error: --resume no/such/run: no checkpoint.pt in that folder"),
+])
+def test_bad_input_is_one_line_and_exit_2(extra, message, tmp_path):
+    proc, dirs = run_script("dqn_sf_sc", [*TINY, *extra], tmp_path / "runs")
+    assert proc.returncode == 2 and proc.stderr.strip().splitlines() == [message], proc.stderr
+    assert dirs == [] and not (tmp_path / "runs").exists()
+
+
+@pytest.mark.slow
+def test_a_choice_outside_the_type_is_refused_by_tyro(tmp_path):
+    proc, dirs = run_script("dqn", ["--drift", "sideways"], tmp_path / "runs")
+    assert proc.returncode == 2 and "Traceback" not in proc.stderr and "sideways" in proc.stderr
+    assert dirs == []
+
+
+@pytest.mark.slow
+def test_track_logs_to_wandb_offline(tmp_path, monkeypatch):
+    pytest.importorskip("wandb")
+    monkeypatch.setenv("WANDB_MODE", "offline")
+    monkeypatch.setenv("WANDB_DIR", str(tmp_path))
+    proc, dirs = run_script("dqn", [*TINY, "--track"], tmp_path / "runs")
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    assert len(dirs) == 1 and list((tmp_path / "wandb").glob("offline-run-*"))
