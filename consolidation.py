@@ -1,26 +1,47 @@
-"""Synaptic consolidation (Benna & Fusi 2016) as a chain of K parameter copies.
+"""Synaptic consolidation (Benna & Fusi 2016) as a chain of K copies of a network's parameters.
 
-Paper Section 4, "Learning Successor Features with Synaptic Consolidation", Eqs. 12-14 (the Euler form of
-Eqs. 8-10), parameters from the paper's hyper-parameter table and Appendix B (SPEC section 5):
+Paper Section 4, "Learning Successor Features with Synaptic Consolidation": the Euler step (Eqs. 12-14) of the
+chain's dynamics (Section 3.3, Eqs. 8-10), run after each gradient step of u_1 (Eq. 11). Values from the table
+"Simple SF with Synaptic Consolidation Hyperparameters" (K = 9, g_12 = 0.125, C_1 = 2, consolidation learning
+rate 1), never through Adam (proof sketch, Appendix B); along the chain (docs/consolidation.md):
   C_k = C_1 2^(k-1),  g_{k,k+1} = g_12 2^-(k-1)  (g_{K,K+1} leaks into u_{K+1} = 0),  eta_k = lr * dt / C_k, dt = 1.
 
-All K variables live in one (K, N) block `u`; row 0 is u_1 and the live parameters are views into it, so the
-optimizer's in-place step writes u_1^{t+1/2} straight into the block. One call of `step()` is then
-U <- (I + L) U, all rows from the old values at once (Jacobi, SPEC DECISION "one op"). L is tridiagonal, so
-L U is three diagonals times (shifted) whole blocks: four vectorised ops over all K x N entries, no Python
-loop over variables or parameters. (A dense K x K matmul computes the same thing but, with K <= 9, runs
-2x slower than this on a CPU.)
+Storage. u_1 is the live parameters: they are views into one flat buffer `live` (N,), in their own dtype, which
+the optimizer updates in place; `net.state_dict()` therefore holds u_1 only. The slow variables u_2..u_K are
+`hidden`, one (K-1, N) float64 block. float64, because at K = 9 the per-step coefficient of u_9 is ~2e-6: in
+fp32, pulls below half an ulp of a weight round to zero (an all-fp32 chain kept none of u_7's and u_8's change
+over 100 steps, and was 1.5-7 % off on u_1..u_8 after 100k). In float64 every row's cumulative change over
+100k steps at K = 9 matches an exact float64 chain to 3e-5, the rest being u_1's own fp32 rounding
+(tests/test_consolidation.py).
 
-Usage (the order of the optimizer does not matter; the params must be on their final device first):
+One `step()` is U <- U + L U on U = [u_1^{t+1/2}; u_2^t; ...; u_K^t], every row from the old values (Jacobi,
+as Eqs. 12-14 are written), in float64: u_1^{t+1/2} is read from `live`, and u_1^{t+1} is rounded once into it.
+L is tridiagonal, so L U is three diagonals times shifted rows: four vectorised ops, no loop over variables or
+parameters. On a CPU the columns go in blocks of 2^16, which stay in cache (at K = 9, 2.5x faster than whole
+rows, and as fast as the all-fp32 step); on a GPU there is one block. The step reads only the three diagonals
+of L, taken in __init__: a chain without backflow into u_1 would zero row 0 of L before they are taken.
+
+Usage (the params must be on their final device and dtype first; the optimizer may be built before or after):
     net.to(device); cons = Consolidation(list(net.parameters()), num_variables=9)
     opt = torch.optim.Adam(net.parameters()); ...; loss.backward(); opt.step(); cons.step()
-Anything that later re-points `p.data` (net.to(device), load_state_dict(assign=True)) cuts the link; step()
-then raises. net.load_state_dict / in-place ops / copy.deepcopy(net) are fine.
+Anything that later re-points `p.data` (net.to(device), net.double(), load_state_dict(assign=True)) cuts the
+link; step() then raises. net.load_state_dict, in-place ops and copy.deepcopy(net) are fine.
 """
 import torch
 
+CPU_BLOCK = 1 << 16  # columns per block of the CPU step (9 x 2^16 float64 = 4.7 MB, stays in cache)
+
 
 class Consolidation:
+    """The chain u_1..u_K over `params`, flattened in parameter order (N entries per variable).
+
+    live       (N,) u_1: the live parameters, flat, in their own dtype (the params are views into it)
+    hidden     (K-1, N) float64: u_2..u_K (writable in place, e.g. `cons.hidden[0] = ...` sets u_2)
+    rows()     (K, N) float64 copy of the whole chain, row 0 = live
+    L, matrix  (K, K) float64 on the params' device: L of the step, and I + L
+    C, g       (K,) float64: capacities C_1..C_K and flows g_{1,2}..g_{K,K+1}
+    """
+
     def __init__(self, params, num_variables=9, g12=0.125, c1=2.0, lr=1.0):
         self.params = list(params)
         K = num_variables
@@ -32,9 +53,9 @@ class Consolidation:
         if not self.params or len({(p.dtype, p.device) for p in self.params}) != 1:
             raise ValueError("params must be a non-empty list of tensors sharing one dtype and device")
         if len({id(p) for p in self.params}) != len(self.params):
-            raise ValueError("params must not repeat a tensor (each gets its own slice of u)")
+            raise ValueError("params must not repeat a tensor (each gets its own slice of the chain)")
         self.num_variables, self.g12, self.c1, self.lr = K, g12, c1, lr
-        dtype, device = self.params[0].dtype, self.params[0].device
+        device = self.params[0].device
 
         k = torch.arange(K, dtype=torch.float64)
         self.C = c1 * 2.0**k  # capacities C_1..C_K (beaker sizes)
@@ -46,42 +67,60 @@ class Consolidation:
         L[idx[:-1], idx[1:]] = eta[:-1] * self.g[:-1]  # from u_{k+1}: eta_k g_{k,k+1}
         L[idx, idx] = -(eta * self.g)  # outflow to u_{k+1}; for k = K this is the leak (Eq. 14)
         L[idx[1:], idx[1:]] -= L[idx[1:], idx[:-1]]  # outflow to u_{k-1} (no such term for k = 1, Eq. 12)
-        self.L = L.to(dtype=dtype, device=device)
-        self.matrix = torch.eye(K, dtype=dtype, device=device) + self.L  # I + L, for readers and tests
+        self.L = L.to(device)
+        self.matrix = torch.eye(K, dtype=torch.float64, device=device) + self.L  # I + L, for readers and tests
         self._diag, self._lower, self._upper = (torch.diagonal(self.L, d).clone()[:, None] for d in (0, -1, 1))
 
         numels = [p.numel() for p in self.params]
+        N = sum(numels)
+        block = CPU_BLOCK if device.type == "cpu" else N
         with torch.no_grad():
-            flat = torch.cat([p.detach().reshape(-1) for p in self.params])
-            self.u = flat.expand(K, -1).contiguous()  # hidden variables start equal to the initial params
-            self._out = torch.empty_like(self.u)  # preallocated result buffer of the fused update
-            for p, row0 in zip(self.params, self.u[0].split(numels)):
-                p.data = row0.view_as(p)  # live param = view into u_1: the optimizer writes u_1^{t+1/2}
+            self.live = torch.cat([p.detach().reshape(-1) for p in self.params])  # u_1, the params' own dtype
+            for p, v in zip(self.params, self.live.split(numels)):
+                p.data = v.view_as(p)  # live param = view into `live`: the optimizer writes u_1^{t+1/2} there
+            # row 0: u_1 in float64 during a step; rows 1..K-1: u_2..u_K, starting equal to the initial params
+            self._u = self.live.to(torch.float64).expand(K, -1).contiguous()
+        out = torch.empty(K, min(block, N), dtype=torch.float64, device=device)  # L U of one block
+        self._blocks = [(self._u[:, s:s + block], out[:, :min(block, N - s)]) for s in range(0, N, block)]
+        self.hidden = self._u[1:]
         self._ptrs = [p.data_ptr() for p in self.params]
 
     @torch.no_grad()
     def step(self):
         """One Euler step of Eqs. 12-14 on [u_1^{t+1/2}; u_2^t; ...; u_K^t]; u_1^{t+1} lands in the live params."""
         if any(p.data_ptr() != ptr for p, ptr in zip(self.params, self._ptrs)):
-            raise RuntimeError("a parameter no longer views Consolidation.u (was .data re-pointed, e.g. by "
+            raise RuntimeError("a parameter no longer views Consolidation.live (was .data re-pointed, e.g. by "
                                "net.to(device)?); build Consolidation after the net is on its final device")
-        # L U, every entry from the old U (Jacobi); the small flows are kept on their own scale, not u's:
-        torch.mul(self.u, self._diag, out=self._out)  # -(eta_k g_{k-1,k} + eta_k g_{k,k+1}) u_k
-        self._out[1:].addcmul_(self.u[:-1], self._lower)  # + eta_k g_{k-1,k} u_{k-1}  (none for k = 1, Eq. 12)
-        self._out[:-1].addcmul_(self.u[1:], self._upper)  # + eta_k g_{k,k+1} u_{k+1}  (u_{K+1} = 0: leak, Eq. 14)
-        self.u.add_(self._out)  # Eqs. 12-14; in place, so the live param views see u_1^{t+1}
+        self._u[0].copy_(self.live)  # u_1^{t+1/2} as the optimizer left it (exact in float64)
+        for b, out in self._blocks:  # b: all K rows of a block of columns; out: its L U
+            # L U, every entry from the old U (Jacobi); the small flows are kept on their own scale, not u's:
+            torch.mul(b, self._diag, out=out)  # -(eta_k g_{k-1,k} + eta_k g_{k,k+1}) u_k
+            out[1:].addcmul_(b[:-1], self._lower)  # + eta_k g_{k-1,k} u_{k-1}  (none for k = 1, Eq. 12)
+            out[:-1].addcmul_(b[1:], self._upper)  # + eta_k g_{k,k+1} u_{k+1}  (u_{K+1} = 0: leak, Eq. 14)
+            b.add_(out)  # Eqs. 12-14
+        self.live.copy_(self._u[0])  # u_1^{t+1}, rounded once into the live params
+
+    def rows(self):
+        """(K, N) float64 copy of the chain: row 0 is u_1 (the live params, exactly), rows 1..K-1 are u_2..u_K."""
+        return torch.cat([self.live.to(torch.float64)[None], self.hidden])
 
     @torch.no_grad()
     def distances(self):
-        """(K-1,) L2 distance of each slow variable u_2..u_K to u_1 (logged as consolidation/u{k}_distance)."""
-        return torch.linalg.vector_norm(self.u[1:] - self.u[:1], dim=1)
+        """(K-1,) float64 L2 distances of u_2..u_K to u_1 (logged as consolidation/u{k}_distance)."""
+        u1 = self._u[0]
+        u1.copy_(self.live)  # row 0 is scratch between steps
+        return torch.stack([torch.linalg.vector_norm(h - u1) for h in self.hidden])  # a row at a time, no (K, N)
 
     def state_dict(self):
-        return {"u": self.u.clone(), "num_variables": self.num_variables, "g12": self.g12, "c1": self.c1,
+        """{"u": rows(), the (K, N) float64 chain with row 0 = the live params exactly, and the four settings}."""
+        return {"u": self.rows(), "num_variables": self.num_variables, "g12": self.g12, "c1": self.c1,
                 "lr": self.lr}
 
     @torch.no_grad()
     def load_state_dict(self, d):
-        if tuple(d["u"].shape) != tuple(self.u.shape):
-            raise ValueError(f"state u has shape {tuple(d['u'].shape)}, expected {tuple(self.u.shape)}")
-        self.u.copy_(d["u"])  # row 0 is the live params, so they are restored too
+        """Restore the hidden rows and the live params (row 0) from state_dict(), bitwise."""
+        u = d["u"]
+        if tuple(u.shape) != tuple(self._u.shape):
+            raise ValueError(f"state u has shape {tuple(u.shape)}, expected {tuple(self._u.shape)}")
+        self.live.copy_(u[0])
+        self.hidden.copy_(u[1:])

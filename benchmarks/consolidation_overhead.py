@@ -1,11 +1,12 @@
-"""How much does synaptic consolidation cost? (SPEC section 5: "a stacked (K x N) update makes the cost one
-small matmul"; the paper reports SC as the slowest method.)
+"""How much does synaptic consolidation cost? (docs/consolidation.md; the paper reports SC as the slowest method.)
 
-(a) Consolidation.step at K = 3, 6, 9 on the paper-size SF side of SF+SC for humanoid (SPEC section 4), timed
-    side by side with one plain copy of the same (K, N) block (interleaved reps, medians). Target: <= 3x a copy.
-(b) SPS of sf_sc.py against sf.py: added with the algorithm scripts (see sps_ratio).
+(a) Consolidation.step at K = 3, 6, 9 on the paper-size SF side of SF+SC for humanoid, timed side by side
+    (interleaved reps, medians) with one plain copy of the chain's storage (the float64 rows u_2..u_K and the
+    live fp32 u_1) and with the fp32 step used before the slow rows moved to float64 (the whole chain in one
+    fp32 (K, N) block, four vectorised ops; it rounds the slow rows' updates away). Target: <= 3x a copy.
+(b) SPS of sf_sc.py against sf.py (--skip-sps leaves it out; it runs the scripts with their current flags).
 
-    python benchmarks/consolidation_overhead.py [--reps 50] [--device cpu|cuda]
+    python benchmarks/consolidation_overhead.py [--reps 50] [--device cpu|cuda] [--stat median|min] [--skip-sps]
 """
 import argparse
 import os
@@ -41,18 +42,42 @@ def timed(fn, device):
     return time.perf_counter() - t0
 
 
-def step_vs_copy(K, reps, device):
-    net = sf_side(device)  # on its final device before Consolidation (the params become views of u)
+class Fp32Chain:
+    """The step before float64: u_1..u_K in one fp32 (K, N) block, U <- U + L U in four vectorised ops."""
+
+    def __init__(self, cons):
+        self.u = cons.rows().float()
+        self.out = torch.empty_like(self.u)
+        self.diag, self.lower, self.upper = (torch.diagonal(cons.L, d).float()[:, None] for d in (0, -1, 1))
+
+    def step(self):
+        torch.mul(self.u, self.diag, out=self.out)
+        self.out[1:].addcmul_(self.u[:-1], self.lower)
+        self.out[:-1].addcmul_(self.u[1:], self.upper)
+        self.u.add_(self.out)
+
+
+def step_vs_copy(K, reps, device, stat=statistics.median):
+    """N, and `stat` (median or min) of the seconds of Consolidation.step, the old fp32 step and one copy."""
+    net = sf_side(device)  # on its final device before Consolidation (the params become views of its buffer)
     cons = Consolidation(list(net.parameters()), num_variables=K)
-    src, dst = cons.u.clone(), torch.empty_like(cons.u)
+    fp32 = Fp32Chain(cons)
+    src = (cons.hidden.clone(), cons.live.clone())
+    dst = tuple(torch.empty_like(t) for t in src)
+
+    def copy():
+        for d, s in zip(dst, src):
+            d.copy_(s)
+
+    fns = (cons.step, fp32.step, copy)
     for _ in range(3):  # warm up allocator / kernels
-        cons.step()
-        dst.copy_(src)
-    step_t, copy_t = [], []
-    for _ in range(reps):  # interleaved so both see the same machine load
-        step_t.append(timed(cons.step, device))
-        copy_t.append(timed(lambda: dst.copy_(src), device))
-    return cons.u.shape[1], statistics.median(step_t), statistics.median(copy_t)
+        for fn in fns:
+            fn()
+    times = [[], [], []]
+    for _ in range(reps):  # interleaved so all three see the same machine load
+        for t, fn in zip(times, fns):
+            t.append(timed(fn, device))
+    return cons.live.numel(), *(stat(t) for t in times)
 
 
 def sps_ratio(device=torch.device("cpu"), ks=(3, 6, 9), reps=2, steps=6000, learning_starts=1000):
@@ -98,21 +123,25 @@ def sps_ratio(device=torch.device("cpu"), ks=(3, 6, 9), reps=2, steps=6000, lear
 
 def main():
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--reps", type=int, default=50, help="timed repetitions per K (median reported)")
+    parser.add_argument("--reps", type=int, default=50, help="timed repetitions per K")
     parser.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
+    parser.add_argument("--stat", choices=("median", "min"), default="median",
+                        help="statistic over the reps (min: the machine's least disturbed rep, on a shared machine)")
     parser.add_argument("--skip-sps", action=argparse.BooleanOptionalAction, default=False,
                         help="skip part (b), the SPS comparison of sf_sc.py against sf.py")
     args = parser.parse_args()
     device = torch.device(args.device)
-    print(f"(a) Consolidation.step vs one copy of the (K, N) block; device={device}, "
-          f"threads={torch.get_num_threads()}, reps={args.reps}")
-    print(f"{'K':>2} {'N':>9} {'step ms':>9} {'copy ms':>9} {'ratio':>6}")
+    print(f"(a) Consolidation.step (u_2..u_K in float64) vs one copy of its storage and vs the old all-fp32 step; "
+          f"device={device}, threads={torch.get_num_threads()}, {args.stat} of {args.reps} reps")
+    print(f"{'K':>2} {'N':>9} {'step ms':>9} {'fp32 ms':>9} {'copy ms':>9} {'step/copy':>9} {'step/fp32':>9}")
     ratios = {}
     for K in (3, 6, 9):
-        N, t_step, t_copy = step_vs_copy(K, args.reps, device)
+        stat = {"median": statistics.median, "min": min}[args.stat]
+        N, t_step, t_fp32, t_copy = step_vs_copy(K, args.reps, device, stat)
         ratios[K] = t_step / t_copy
-        print(f"{K:>2} {N:>9} {t_step * 1e3:>9.3f} {t_copy * 1e3:>9.3f} {ratios[K]:>5.2f}x")
-    print("ratios:", ", ".join(f"K={K}: {r:.2f}x" for K, r in ratios.items()),
+        print(f"{K:>2} {N:>9} {t_step * 1e3:>9.3f} {t_fp32 * 1e3:>9.3f} {t_copy * 1e3:>9.3f} "
+              f"{ratios[K]:>8.2f}x {t_step / t_fp32:>8.2f}x")
+    print("step/copy:", ", ".join(f"K={K}: {r:.2f}x" for K, r in ratios.items()),
           "(target <= 3x)" if max(ratios.values()) <= 3 else "(ABOVE the 3x target)")
     if not args.skip_sps:
         sps_ratio(device=device)

@@ -1,14 +1,16 @@
-"""Tests for consolidation.py (paper Section 4, Eqs. 12-14; SPEC section 5)."""
+"""Tests for consolidation.py (paper Section 4, Eqs. 12-14; docs/consolidation.md)."""
 import copy
 import io
 import os
 import sys
 
+import numpy as np
 import pytest
 import torch
 import torch.nn as nn
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+import consolidation  # noqa: E402
 from consolidation import Consolidation  # noqa: E402
 
 
@@ -16,12 +18,31 @@ def flat(net):
     return torch.cat([p.detach().reshape(-1) for p in net.parameters()])
 
 
+class ReferenceChain:
+    """Eqs. 12-14 written out per variable, in float64 numpy, on a (K, N) array r (row 0 = u_1)."""
+
+    def __init__(self, r, g12=0.125, c1=2.0, lr=1.0):
+        K = r.shape[0]
+        self.r = r.astype(np.float64)
+        self.g = g12 * 2.0 ** -np.arange(K)[:, None]  # g_{k,k+1}, the last one the leak
+        self.eta = lr / (c1 * 2.0 ** np.arange(K)[:, None])  # eta_k = lr dt / C_k
+        self.inc = np.empty_like(self.r)
+
+    def step(self):
+        r, inc = self.r, self.inc
+        flow = self.g[:-1] * (r[1:] - r[:-1])  # g_{k,k+1} (u_{k+1} - u_k), k = 1..K-1, from the old values
+        inc[:-1] = flow  # into u_k from u_{k+1}
+        inc[-1] = -self.g[-1] * r[-1]  # the leak g_{K,K+1} (0 - u_K), Eq. 14
+        inc[1:] -= flow  # out of u_{k+1} into u_k
+        r += self.eta * inc
+
+
 def test_step_matches_hand_computed_euler_step_k3():
     # C = (2, 4, 8), g = (0.125, 0.0625, 0.03125), eta = (0.5, 0.25, 0.125); u_1 = the live param [1, 0].
     p = torch.tensor([1.0, 0.0])
     c = Consolidation([p], num_variables=3)
-    c.u[1] = torch.tensor([0.0, 2.0])  # u_2
-    c.u[2] = torch.tensor([4.0, -8.0])  # u_3
+    c.hidden[0] = torch.tensor([0.0, 2.0])  # u_2
+    c.hidden[1] = torch.tensor([4.0, -8.0])  # u_3
     c.step()
     # column 0, (u1, u2, u3) = (1, 0, 4):
     #   Eq. 12: 1 + 0.5*0.125*(0 - 1)                          = 0.9375
@@ -30,32 +51,82 @@ def test_step_matches_hand_computed_euler_step_k3():
     # column 1, (u1, u2, u3) = (0, 2, -8):
     #   Eq. 12: 0 + 0.0625*2 = 0.125;  Eq. 13: 2 + 0.25*(0.125*(-2) + 0.0625*(-10)) = 1.78125
     #   Eq. 14: -8 + 0.125*(0.0625*10 + 0.03125*8) = -7.890625
-    expected = torch.tensor([[0.9375, 0.125], [0.09375, 1.78125], [3.953125, -7.890625]])
-    assert torch.equal(c.u, expected)
-    assert torch.equal(p, expected[0])  # u_1^{t+1} written back into the live param
+    expected = torch.tensor([[0.9375, 0.125], [0.09375, 1.78125], [3.953125, -7.890625]], dtype=torch.float64)
+    assert c.rows().dtype == torch.float64 and torch.equal(c.rows(), expected)
+    assert p.dtype == torch.float32 and torch.equal(p, expected[0].float())  # u_1^{t+1} in the live param
 
 
 def test_matrix_is_tridiagonal_with_paper_rates_and_lr_scaling():
     c = Consolidation([torch.zeros(2)], num_variables=3)
-    assert torch.allclose(c.C, torch.tensor([2.0, 4.0, 8.0], dtype=torch.float64))
-    assert torch.allclose(c.g, torch.tensor([0.125, 0.0625, 0.03125], dtype=torch.float64))
+    assert torch.equal(c.C, torch.tensor([2.0, 4.0, 8.0], dtype=torch.float64))
+    assert torch.equal(c.g, torch.tensor([0.125, 0.0625, 0.03125], dtype=torch.float64))
     expected_L = torch.tensor([
         [-0.0625, 0.0625, 0.0],  # eta_1 g_12, no k-1 term
         [0.03125, -0.046875, 0.015625],  # eta_2 g_12, -(eta_2 g_12 + eta_2 g_23), eta_2 g_23
         [0.0, 0.0078125, -0.01171875],  # eta_3 g_23, -(eta_3 g_23 + eta_3 g_34 leak)
-    ])
+    ], dtype=torch.float64)
+    assert c.L.dtype == c.matrix.dtype == torch.float64  # the step runs in float64 whatever the params' dtype
     assert torch.equal(c.L, expected_L)
-    assert torch.equal(c.matrix, torch.eye(3) + expected_L)
+    assert torch.equal(c.matrix, torch.eye(3, dtype=torch.float64) + expected_L)
     half = Consolidation([torch.zeros(2)], num_variables=3, lr=0.5)
     assert torch.equal(half.L, 0.5 * expected_L)
 
     c9 = Consolidation([torch.zeros(1)], num_variables=9)
     M = c9.matrix
-    assert torch.equal(torch.triu(M, 2), torch.zeros(9, 9)) and torch.equal(torch.tril(M, -2), torch.zeros(9, 9))
+    zeros = torch.zeros(9, 9, dtype=torch.float64)
+    assert torch.equal(torch.triu(M, 2), zeros) and torch.equal(torch.tril(M, -2), zeros)
     # rows of L sum to 0 (pure exchange) except the last, which loses eta_K g_{K,K+1} = (1/512)(0.125/256)
     row_sums = c9.L.sum(1)
-    assert torch.allclose(row_sums[:-1], torch.zeros(8), atol=1e-9)
-    assert row_sums[-1].item() == pytest.approx(-(1 / 512) * (0.125 / 256), rel=1e-6)
+    assert torch.allclose(row_sums[:-1], torch.zeros(8, dtype=torch.float64), rtol=0, atol=1e-15)
+    assert row_sums[-1].item() == pytest.approx(-(1 / 512) * (0.125 / 256), rel=1e-12)
+
+
+def test_100k_steps_at_k9_match_an_exact_float64_chain():
+    """In fp32 the slow rows' pulls (coefficient ~2e-6 at K = 9) round away. 64 fp32 weights of size ~0.05, u_1
+    pushed by a random step of ~1e-4 every step (as an optimizer does); the same steps drive a float64 chain
+    written out from Eqs. 12-14. Every row's cumulative change must match it to 0.1 % (measured: <= 2.4e-5,
+    u_1's own fp32 rounding; with the whole chain in fp32, u_1..u_8 were 1.5-7 % off)."""
+    K, N, T = 9, 64, 100_000
+    gen = torch.Generator().manual_seed(0)
+    w0 = torch.rand(N, generator=gen) * 0.2 - 0.1
+    pushes = torch.randn(T, N, generator=gen) * 1e-4
+    p = w0.clone()
+    c = Consolidation([p], num_variables=K)
+    ref = ReferenceChain(np.tile(w0.numpy(), (K, 1)))
+    start, ref_start = c.rows().numpy(), ref.r.copy()
+    for push, push64 in zip(pushes.unbind(), pushes.double().numpy()):
+        p.add_(push)  # the optimizer's in-place fp32 step of u_1
+        c.step()
+        ref.r[0] += push64
+        ref.step()
+    change, ref_change = c.rows().numpy() - start, ref.r - ref_start
+    assert np.abs(ref.r).max() < 0.2  # weight-like values throughout
+    assert (np.linalg.norm(ref_change, axis=1) > 1e-4).all()  # every row did move
+    rel_err = np.linalg.norm(change - ref_change, axis=1) / np.linalg.norm(ref_change, axis=1)
+    assert (rel_err < 1e-3).all(), rel_err
+
+
+def test_slow_rows_keep_sub_fp32_ulp_pulls():
+    # 100 steps at K = 9: u_7 and u_8 move by less than half an fp32 ulp of their weight per step; their
+    # changes must still add up (the whole chain in fp32 left them exactly where they started).
+    K = 9
+    gen = torch.Generator().manual_seed(1)
+    w0 = torch.rand(64, generator=gen) * 0.2 - 0.1
+    p = w0.clone()
+    c = Consolidation([p], num_variables=K)
+    ref = ReferenceChain(np.tile(w0.numpy(), (K, 1)))
+    start, ref_start = c.rows().numpy(), ref.r.copy()
+    for _ in range(100):
+        push = torch.randn(64, generator=gen) * 1e-3
+        p.add_(push)
+        c.step()
+        ref.r[0] += push.double().numpy()
+        ref.step()
+    change, ref_change = c.rows().numpy() - start, ref.r - ref_start
+    half_ulp = np.spacing(np.abs(w0.numpy())).astype(np.float64) / 2
+    assert (np.abs(ref_change[6:8]) / 100 < half_ulp).all()  # tiny changes per step ...
+    rel_err = np.linalg.norm(change - ref_change, axis=1) / np.linalg.norm(ref_change, axis=1)
+    assert (rel_err < 1e-3).all(), rel_err  # ... kept all the same
 
 
 @pytest.mark.parametrize("opt_name", ["sgd", "adam"])
@@ -73,18 +144,18 @@ def test_gradient_step_on_live_params_is_seen_as_u1_half(opt_name, optimizer_fir
         opt = make_opt()
     x, y = torch.randn(16, 3), torch.randn(16, 2)
     for _ in range(3):
-        before = c.u.clone()
+        before = c.rows()
         opt.zero_grad()
         ((net(x) - y) ** 2).mean().backward()
         opt.step()
         u1_half = flat(net)
-        assert not torch.equal(u1_half, before[0])  # the optimizer moved u_1 ...
-        assert torch.equal(c.u[0], u1_half)  # ... and the block sees it (views, no copy)
-        assert torch.equal(c.u[1:], before[1:])
-        expected = c.matrix @ torch.cat([u1_half[None], before[1:]])
+        assert not torch.equal(u1_half.double(), before[0])  # the optimizer moved u_1 ...
+        assert torch.equal(c.live, u1_half) and torch.equal(c.rows()[0], u1_half.double())  # ... in place
+        assert torch.equal(c.rows()[1:], before[1:])
+        expected = c.matrix @ torch.cat([u1_half.double()[None], before[1:]])
         c.step()
-        assert torch.allclose(c.u, expected, atol=1e-6)
-        assert torch.equal(flat(net), c.u[0])  # live params are u_1^{t+1}
+        torch.testing.assert_close(c.hidden, expected[1:], rtol=1e-15, atol=1e-15)  # float64 rows
+        torch.testing.assert_close(flat(net), expected[0].float(), rtol=0, atol=0)  # u_1^{t+1}, rounded once
 
 
 def test_step_input_reaches_slower_variables_later_and_smaller():
@@ -95,7 +166,7 @@ def test_step_input_reaches_slower_variables_later_and_smaller():
     for _ in range(1500):
         p.fill_(1.0)  # hold u_1^{t+1/2} = 1 (a step input), everything else starts at 0
         c.step()
-        hist.append(c.u[:, 0].clone())
+        hist.append(c.rows()[:, 0])
     hist = torch.stack(hist)  # (T, K)
     assert (hist[:, :-1] >= hist[:, 1:]).all()  # at every time, slower variables are smaller
     first = [int((hist[:, k] > 1e-3).nonzero()[0]) for k in range(K)]
@@ -110,20 +181,19 @@ def test_step_input_steady_state_k3():
     for _ in range(8000):
         p.fill_(1.0)
         c.step()
-    assert c.u[1, 0].item() == pytest.approx(6 / 7, abs=1e-6)
-    assert c.u[2, 0].item() == pytest.approx(4 / 7, abs=1e-6)
+    assert c.hidden[0, 0].item() == pytest.approx(6 / 7, abs=1e-6)
+    assert c.hidden[1, 0].item() == pytest.approx(4 / 7, abs=1e-6)
 
 
 def test_leak_drains_the_chain_monotonically():
     p = torch.ones(1)
     c = Consolidation([p], num_variables=3)  # all variables start at 1, nothing drives u_1
-    C = c.C.float()
     totals = []
     for _ in range(5000):
         c.step()
-        totals.append(float(C @ c.u[:, 0]))
+        totals.append(float(c.C @ c.rows()[:, 0]))
     assert all(a > b for a, b in zip(totals, totals[1:]))
-    assert c.u[-1, 0].item() < 1e-3 and c.u.abs().max().item() < 1e-3
+    assert c.hidden[-1, 0].item() < 1e-3 and c.rows().abs().max().item() < 1e-3
 
 
 def test_only_the_leak_changes_the_capacity_weighted_total():
@@ -132,14 +202,14 @@ def test_only_the_leak_changes_the_capacity_weighted_total():
     for K, lr in ((3, 1.0), (9, 1.0), (9, 0.5)):
         p = torch.randn(5, dtype=torch.float64)
         c = Consolidation([p], num_variables=K, lr=lr)
-        c.u[1:] = torch.randn(K - 1, 5, dtype=torch.float64)
+        c.hidden[:] = torch.randn(K - 1, 5, dtype=torch.float64)
         for _ in range(10):
-            total_before, uK = c.C @ c.u, c.u[-1].clone()
+            total_before, uK = c.C @ c.rows(), c.hidden[-1].clone()
             c.step()
-            assert torch.allclose(c.C @ c.u - total_before, -lr * c.g[-1] * uK, atol=1e-12)
+            assert torch.allclose(c.C @ c.rows() - total_before, -lr * c.g[-1] * uK, rtol=0, atol=1e-12)
 
 
-def test_state_dict_round_trip():
+def test_state_dict_round_trip_is_bitwise_and_restores_the_live_params():
     torch.manual_seed(0)
     net = nn.Sequential(nn.Linear(3, 4), nn.ReLU(), nn.Linear(4, 2))
     c = Consolidation(list(net.parameters()), num_variables=6)
@@ -150,19 +220,41 @@ def test_state_dict_round_trip():
         opt.step()
         c.step()
     sd = c.state_dict()
+    assert set(sd) == {"u", "num_variables", "g12", "c1", "lr"}
+    assert sd["u"].dtype == torch.float64 and sd["u"].shape == (6, 26)
+    assert torch.equal(sd["u"][0], flat(net).double())  # row 0: the live params, exactly
+    assert not torch.equal(sd["u"][1:], sd["u"][1:].float().double())  # hidden rows use float64's extra bits
     buf = io.BytesIO()
     torch.save(sd, buf)
     buf.seek(0)
-    c.step()  # the saved state is a snapshot, not a view of the live block
-    assert not torch.equal(sd["u"], c.u)
+    c.step()  # the saved state is a snapshot, not a view of the live chain
+    assert not torch.equal(sd["u"], c.rows())
 
     net2 = nn.Sequential(nn.Linear(3, 4), nn.ReLU(), nn.Linear(4, 2))
     c2 = Consolidation(list(net2.parameters()), num_variables=6)
-    c2.load_state_dict(torch.load(buf))
-    assert torch.equal(c2.u, sd["u"])
-    assert torch.equal(flat(net2), sd["u"][0])  # live params restored from u_1
+    assert not torch.equal(flat(net2), flat(net))
+    c2.load_state_dict(torch.load(buf, weights_only=True))
+    assert torch.equal(c2.rows(), sd["u"])  # bitwise, hidden rows included
+    assert torch.equal(c2.state_dict()["u"], sd["u"])
+    assert torch.equal(flat(net2), sd["u"][0].float())  # live params restored from u_1
+    c2.step()  # and still linked: the step moves the live params
+    assert not torch.equal(flat(net2), sd["u"][0].float())
     with pytest.raises(ValueError):
         Consolidation([torch.zeros(3)], num_variables=3).load_state_dict(sd)
+
+
+def test_net_state_dict_holds_only_the_live_params():
+    # torch.save stores a view's whole storage: the live params must not be views into the (K, N) chain
+    net = nn.Sequential(nn.Linear(64, 64), nn.Linear(64, 64))
+    c = Consolidation(list(net.parameters()), num_variables=9)
+    c.step()
+    nbytes = 4 * c.live.numel()
+    buf = io.BytesIO()
+    torch.save(net.state_dict(), buf)
+    assert nbytes < len(buf.getvalue()) < nbytes + 8192  # the chain would be 9 x 2 x as much
+    for p in net.parameters():
+        assert p.untyped_storage().data_ptr() == c.live.untyped_storage().data_ptr()
+        assert p.untyped_storage().nbytes() == nbytes
 
 
 def test_net_load_state_dict_and_deepcopy_keep_working():
@@ -170,9 +262,9 @@ def test_net_load_state_dict_and_deepcopy_keep_working():
     net, other = nn.Linear(3, 2), nn.Linear(3, 2)
     c = Consolidation(list(net.parameters()), num_variables=3)
     net.load_state_dict(other.state_dict())  # in-place copy into the views
-    assert torch.equal(c.u[0], flat(other))
+    assert torch.equal(c.live, flat(other)) and torch.equal(c.rows()[0], flat(other).double())
     target = copy.deepcopy(net)  # a target net gets its own storage
-    c.u[1:] = 0.0
+    c.hidden[:] = 0.0
     c.step()
     assert torch.equal(flat(target), flat(other)) and not torch.equal(flat(net), flat(other))
     net.double()  # re-points .data: the link is cut, step must refuse rather than silently drift
@@ -184,12 +276,38 @@ def test_net_load_state_dict_and_deepcopy_keep_working():
 def test_shapes(K):
     net = nn.Linear(4, 3)
     c = Consolidation(list(net.parameters()), num_variables=K)
-    assert c.u.shape == (K, 15) and c.matrix.shape == (K, K) and c.C.shape == (K,) and c.g.shape == (K,)
-    assert c.distances().shape == (K - 1,)
-    assert torch.equal(c.distances(), torch.zeros(K - 1))  # hidden rows start equal to the initial params
+    assert c.rows().shape == (K, 15) and c.rows().dtype == torch.float64
+    assert c.hidden.shape == (K - 1, 15) and c.hidden.dtype == torch.float64
+    assert c.live.shape == (15,) and c.live.dtype == torch.float32
+    assert c.matrix.shape == (K, K) and c.C.shape == (K,) and c.g.shape == (K,)
+    assert c.distances().shape == (K - 1,) and c.distances().dtype == torch.float64
+    assert torch.equal(c.distances(), torch.zeros(K - 1, dtype=torch.float64))  # hidden rows start at the init
     with torch.no_grad():
         net.bias += 1.0
-    assert torch.allclose(c.distances(), torch.full((K - 1,), 3**0.5))
+    torch.testing.assert_close(c.distances(), torch.full((K - 1,), 3**0.5, dtype=torch.float64))
+    u = c.rows()
+    u[1:] = 5.0  # rows() is a copy
+    assert torch.equal(c.hidden, c.rows()[1:]) and not torch.equal(c.hidden, u[1:])
+
+
+def test_step_blocks_give_the_same_numbers_as_one_block(monkeypatch):
+    # on a CPU the step goes through the columns in blocks of CPU_BLOCK; the last block may be shorter
+    torch.manual_seed(0)
+    w = torch.randn(3 * 1000 + 5) * 0.05
+    a, b = w.clone(), w.clone()
+    cb = Consolidation([b], num_variables=4)
+    assert len(cb._blocks) == 1 and consolidation.CPU_BLOCK > w.numel()
+    monkeypatch.setattr(consolidation, "CPU_BLOCK", 1000)
+    ca = Consolidation([a], num_variables=4)
+    assert [blk.shape[1] for blk, _ in ca._blocks] == [1000, 1000, 1000, 5]
+    for c in (ca, cb):
+        c.hidden[:] = torch.linspace(-0.1, 0.1, w.numel(), dtype=torch.float64)
+    for _ in range(3):
+        for p, c in ((a, ca), (b, cb)):
+            p.add_(1e-3)
+            c.step()
+    assert torch.equal(ca.rows(), cb.rows())
+    assert not torch.equal(ca.hidden, torch.linspace(-0.1, 0.1, w.numel(), dtype=torch.float64))  # it moved
 
 
 @pytest.mark.parametrize("kwargs", [dict(num_variables=1), dict(num_variables=0), dict(num_variables=2.5),
@@ -216,14 +334,15 @@ def test_multiple_params_rows_follow_parameter_order():
     params = list(net.parameters())
     init = [p.detach().clone() for p in params]
     c = Consolidation(params, num_variables=3)
-    assert c.u.shape == (3, 12 + 4 + 8 + 2)
+    assert c.rows().shape == (3, 12 + 4 + 8 + 2)
     offsets = [0, 12, 16, 24, 26]
     for k in range(3):
         for p0, a, b in zip(init, offsets, offsets[1:]):
-            assert torch.equal(c.u[k, a:b], p0.reshape(-1))
+            assert torch.equal(c.rows()[k, a:b], p0.reshape(-1).double())
     with torch.no_grad():
         net[2].weight[1, 3] = 7.0  # the 8th entry of the third tensor
-    assert c.u[0, 16 + 7].item() == 7.0 and torch.equal(c.u[1], torch.cat([p.reshape(-1) for p in init]))
+    assert c.live[16 + 7].item() == 7.0
+    assert torch.equal(c.hidden[0], torch.cat([p.reshape(-1) for p in init]).double())
     out = net(torch.randn(5, 3))  # forward and backward still work through the views
     out.sum().backward()
     assert all(p.grad is not None and p.grad.shape == p.shape for p in params)
@@ -236,12 +355,12 @@ def test_cuda_matches_cpu():
     net_gpu = copy.deepcopy(net).cuda()
     c_cpu = Consolidation(list(net.parameters()), num_variables=9)
     c_gpu = Consolidation(list(net_gpu.parameters()), num_variables=9)
-    assert c_gpu.u.is_cuda and c_gpu.matrix.is_cuda
+    assert c_gpu.hidden.is_cuda and c_gpu.live.is_cuda and c_gpu.matrix.is_cuda
     for c in (c_cpu, c_gpu):
-        c.u[1:] = torch.linspace(-1, 1, c.u.shape[1], device=c.u.device)
+        c.hidden[:] = torch.linspace(-1, 1, c.hidden.shape[1], dtype=torch.float64, device=c.hidden.device)
     for _ in range(20):
         c_cpu.step()
         c_gpu.step()
-    assert torch.allclose(c_gpu.u.cpu(), c_cpu.u, atol=1e-6)
-    assert torch.allclose(flat(net_gpu).cpu(), c_cpu.u[0], atol=1e-6)
+    torch.testing.assert_close(c_gpu.rows().cpu(), c_cpu.rows(), rtol=0, atol=1e-12)
+    torch.testing.assert_close(flat(net_gpu).cpu(), c_cpu.live, rtol=0, atol=1e-6)
     assert c_gpu.distances().is_cuda
