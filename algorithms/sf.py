@@ -174,6 +174,8 @@ class ReplayBuffer:
     of one episode: a terminal stops the sum with no bootstrap; a truncation (or the newest entry) stops it
     and bootstraps from that entry's stored next_obs; the discount is gamma^k for the k steps actually used."""
 
+    ARRAYS = ("obs", "next_obs", "actions", "rewards", "terminated", "ends")
+
     def __init__(self, size, obs_dim, act_dim, n_step, gamma, seed):
         self.obs, self.next_obs = np.zeros((size, obs_dim), np.float32), np.zeros((size, obs_dim), np.float32)
         self.actions, self.rewards = np.zeros((size, act_dim), np.float32), np.zeros(size, np.float32)
