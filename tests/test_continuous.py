@@ -1,18 +1,23 @@
-"""Tests of the continuous-control scripts: algorithms/td3.py, td3_sc.py, sf.py, sf_sc.py.
+"""Tests of the continuous-control scripts: algorithms/td3.py, td3_sc.py, sf.py, sf_sc.py (docs/continuous.md).
 
-Every script runs as a user would run it (`python algorithms/X.py ...`, cwd = repo root, no PYTHONPATH), at tiny
-sizes, once per drift kind; the runs are shared by the checks below through a module-level cache.
+The update functions are checked against hand computations in-process (seconds); the scripts then run as a user
+runs them (`python algorithms/X.py ...`, cwd = repo root, no PYTHONPATH) at tiny sizes, marked slow, with the runs
+shared by the checks through a module-level cache.
 """
+import copy
+import inspect
 import json
 import math
-import subprocess
-import sys
-from pathlib import Path
+import shutil
+import signal
+import time
 
 import numpy as np
 import pytest
 import torch
-from util import ROOT, load_script, user_env
+import torch.nn.functional as F
+from consolidation import Consolidation
+from util import ROOT, load_script, run_dirs, run_script, scalars, start_script, summary
 
 SCRIPTS = ("td3", "td3_sc", "sf", "sf_sc")
 DRIFTS = ("periodic", "nonperiodic", "ou", "none")
@@ -20,131 +25,245 @@ K = 9
 TINY = ["--env-id", "cheetah", "--total-timesteps", "2000", "--learning-starts", "500", "--batch-size", "32",
         "--hidden-dim", "32", "--buffer-size", "5000", "--eval-frequency", "1000", "--eval-episodes", "1",
         "--drift-period", "4000", "--episodes-per-change", "1", "--no-progress", "--seed", "3"]
-SUMMARY_KEYS = {"status", "error", "final_eval_return", "auc", "sps", "wall_time_s", "global_step", "physics_errors",
-                "args", "eval_steps", "eval_returns"}
+SUMMARY_KEYS = {"status", "error", "final_eval_return", "auc", "sps", "wall_time_s", "global_step", "n_updates",
+                "device", "losses", "physics_errors", "args", "eval_steps", "eval_returns"}
 BASE_TAGS = {"charts/episodic_return", "charts/episodic_length", "charts/SPS", "drift/value", "eval/episodic_return",
              "eval/auc", "losses/qf1_loss", "losses/qf2_loss", "losses/qf_loss", "losses/actor_loss",
              "losses/qf1_values"}
 SF_TAGS = {"losses/reward_loss", "sf/w_norm"}
 SC_TAGS = {f"consolidation/u{k}_distance" for k in range(2, K + 1)}
+DETERMINISTIC_KEYS = ("final_eval_return", "auc", "eval_returns", "eval_steps", "losses", "global_step", "n_updates")
 
 
-def run_script(script, args, runs_dir, cwd=ROOT):
-    """Run <script>.py as a user would: `python algorithms/<script>.py` from the repo root, or `python <script>.py`
-    from `cwd`, where it was copied; returns (CompletedProcess, list of run folders)."""
-    path = f"algorithms/{script}.py" if cwd == ROOT else f"{script}.py"
-    proc = subprocess.run([sys.executable, path, *args, "--runs-dir", str(runs_dir)], cwd=cwd, env=user_env(),
-                          capture_output=True, text=True, timeout=300)
-    return proc, sorted(Path(runs_dir).glob("*")) if Path(runs_dir).exists() else []
+@pytest.fixture(scope="module")
+def td3():
+    return load_script("td3")
 
 
-_RUNS = {}
+@pytest.fixture(scope="module")
+def sf():
+    return load_script("sf")
 
 
-def tiny_run(script, drift, tmp_path_factory, extra=()):
-    """One tiny run per (script, drift, extra), cached for the module."""
-    key = (script, drift, tuple(extra))
-    if key not in _RUNS:
-        runs_dir = tmp_path_factory.mktemp(f"{script}_{drift}")
-        proc, run_dirs = run_script(script, [*TINY, "--drift", drift, *extra], runs_dir)
-        assert proc.returncode == 0, proc.stderr[-3000:]
-        assert len(run_dirs) == 1, run_dirs
-        _RUNS[key] = (proc, run_dirs[0], json.loads((run_dirs[0] / "summary.json").read_text()))
-    return _RUNS[key]
+def batch(obs_dim=3, act_dim=2, n=6, seed=0):
+    g = torch.Generator().manual_seed(seed)
+    return dict(obs=torch.randn(n, obs_dim, generator=g), actions=torch.rand(n, act_dim, generator=g) * 2 - 1,
+                next_obs=torch.randn(n, obs_dim, generator=g), returns=torch.randn(n, generator=g),
+                discounts=torch.tensor([0.99**3, 0.0, 0.99, 0.99**2, 0.99**3, 0.99**3])[:n],
+                rewards=torch.randn(n, generator=g), next_obs_1=torch.randn(n, obs_dim, generator=g))
 
 
-def scalars(run_dir):
-    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
-
-    acc = EventAccumulator(str(run_dir), size_guidance={"scalars": 0})
-    acc.Reload()
-    return {tag: [e.value for e in acc.Scalars(tag)] for tag in acc.Tags()["scalars"]}
+def params(*nets):
+    return [p.detach().clone() for net in nets for p in net.parameters()]
 
 
-# ---------------------------------------------------------------------------------------------------------------
-# Smoke runs: every script under every drift kind
-# ---------------------------------------------------------------------------------------------------------------
-@pytest.mark.parametrize("drift", DRIFTS)
-@pytest.mark.parametrize("script", SCRIPTS)
-def test_smoke_run(script, drift, tmp_path_factory):
-    extra = ["--save-model"] if script.endswith("_sc") and drift == "periodic" else []
-    _, run_dir, summary = tiny_run(script, drift, tmp_path_factory, extra)
-    assert SUMMARY_KEYS <= set(summary)
-    assert summary["status"] == "ok" and summary["error"] is None
-    assert summary["global_step"] == 2000 and summary["eval_steps"] == [1000, 2000]
-    numbers = [summary[k] for k in ("final_eval_return", "auc", "sps", "wall_time_s")] + summary["eval_returns"]
-    assert all(isinstance(x, float) and math.isfinite(x) for x in numbers), numbers
-    assert summary["physics_errors"] == 0
-    assert summary["args"]["drift"] == drift and summary["args"]["env_id"] == "cheetah"
-
-    tags = scalars(run_dir)
-    expected = BASE_TAGS | (SF_TAGS if script.startswith("sf") else set()) | (SC_TAGS if "_sc" in script else set())
-    assert expected <= set(tags), expected - set(tags)
-    assert not any(tag.startswith("consolidation/") for tag in tags) or "_sc" in script
-    assert all(math.isfinite(v) for values in tags.values() for v in values)
-    assert tags["eval/episodic_return"] == pytest.approx(summary["eval_returns"])
-    assert tags["eval/auc"][-1] == pytest.approx(summary["auc"])
-    assert summary["auc"] == pytest.approx(0.5 * 1000 * sum(summary["eval_returns"]))  # trapezoid, two points
-    drift_values = tags["drift/value"]
-    if drift == "none":
-        assert set(drift_values) == {1.0}
-    else:
-        assert len(set(drift_values)) > 1 and all(0.2 - 1e-6 <= v <= 1.8 + 1e-6 for v in drift_values)
-    if "_sc" in script:  # slow variables separate from u_1 once learning starts
-        assert tags[f"consolidation/u{K}_distance"][-1] > 0
+def assert_same(a, b):
+    assert len(a) == len(b)
+    for x, y in zip(a, b):
+        torch.testing.assert_close(x, y, rtol=0, atol=0)
 
 
-@pytest.mark.parametrize("script", ["td3", "sf_sc"])
-def test_same_seed_same_numbers(script, tmp_path_factory):
-    _, _, first = tiny_run(script, "periodic", tmp_path_factory,
-                           ["--save-model"] if script.endswith("_sc") else [])
-    runs_dir = tmp_path_factory.mktemp(f"{script}_again")
-    proc, run_dirs = run_script(script, [*TINY, "--drift", "periodic"], runs_dir)
-    assert proc.returncode == 0, proc.stderr[-3000:]
-    second = json.loads((run_dirs[0] / "summary.json").read_text())
-    for key in ("final_eval_return", "auc", "eval_returns", "eval_steps"):
-        assert first[key] == second[key], key
+def assert_changed(before, after):
+    assert any(not torch.equal(x, y) for x, y in zip(before, after))
 
 
 # ---------------------------------------------------------------------------------------------------------------
-# Bad input and failures
+# TD3's update, by hand
 # ---------------------------------------------------------------------------------------------------------------
-def test_unknown_env_id_lists_valid_ids(tmp_path):
-    proc, run_dirs = run_script("sf_sc", ["--env-id", "cheetahh", "--total-timesteps", "10"], tmp_path / "runs")
-    assert proc.returncode != 0
-    assert "unknown env id 'cheetahh'" in proc.stderr
-    assert all(name in proc.stderr for name in ("cheetah", "humanoid", "walker-walk", "cheetah-run"))
-    assert run_dirs == []  # refused before any work
+def td3_nets(module, seed=0):
+    torch.manual_seed(seed)
+    actor, qf1, qf2 = module.Actor(3, 2, 8), module.QNetwork(3, 2, 8), module.QNetwork(3, 2, 8)
+    return actor, qf1, qf2, copy.deepcopy(actor), copy.deepcopy(qf1), copy.deepcopy(qf2)
 
 
-@pytest.mark.parametrize("script", ["td3", "sf"])
-def test_negative_budget_refused_before_any_work(script, tmp_path):
-    proc, run_dirs = run_script(script, ["--env-id", "cheetah", "--total-timesteps=-5"], tmp_path / "runs")
-    assert proc.returncode != 0
-    assert "--total-timesteps must be > 0" in proc.stderr
-    assert run_dirs == []
+def test_td3_target_is_the_clipped_double_q_of_the_target_nets(td3):
+    actor, qf1, qf2, target_actor, qf1_target, qf2_target = td3_nets(td3)
+    for p in qf2_target.parameters():  # make the two target critics disagree clearly
+        p.data.mul_(3.0)
+    data = batch()
+    y = td3.td_target(data, target_actor, qf1_target, qf2_target, policy_noise=0.5, noise_clip=0.0)  # no noise
+    a_next = target_actor(data["next_obs"])
+    q1, q2 = qf1_target(data["next_obs"], a_next), qf2_target(data["next_obs"], a_next)
+    assert (q1 != q2).all()
+    torch.testing.assert_close(y, data["returns"] + data["discounts"] * torch.minimum(q1, q2))
+    assert not y.requires_grad
+    # smoothing noise: clipped to +-c, then the action to [-1, 1]
+    torch.manual_seed(1)
+    y_noisy = td3.td_target(data, target_actor, qf1_target, qf2_target, policy_noise=10.0, noise_clip=0.3)
+    torch.manual_seed(1)
+    noise = (torch.randn_like(data["actions"]) * 10.0).clamp(-0.3, 0.3)
+    a_noisy = (a_next + noise).clamp(-1, 1)
+    expected = torch.minimum(qf1_target(data["next_obs"], a_noisy), qf2_target(data["next_obs"], a_noisy))
+    torch.testing.assert_close(y_noisy, data["returns"] + data["discounts"] * expected)
 
 
-@pytest.mark.parametrize("script", ["td3_sc", "sf_sc"])
-def test_one_consolidation_variable_refused(script, tmp_path):
-    proc, run_dirs = run_script(script, ["--env-id", "cheetah", "--num-consolidation-variables", "1"], tmp_path / "r")
-    assert proc.returncode != 0 and "--num-consolidation-variables must be >= 2" in proc.stderr
-    assert run_dirs == []
+def test_td3_critic_update_is_one_adam_step_on_half_mse_and_touches_only_the_critics(td3):
+    actor, qf1, qf2, *_ = td3_nets(td3)
+    ref1, ref2, actor_before = copy.deepcopy(qf1), copy.deepcopy(qf2), params(actor)
+    opt = torch.optim.Adam([*qf1.parameters(), *qf2.parameters()], lr=1e-2)
+    ref_opt = torch.optim.Adam([*ref1.parameters(), *ref2.parameters()], lr=1e-2)
+    data, y = batch(), torch.randn(6)
+    q1, loss1, loss2 = td3.update_critics(data, y, qf1, qf2, opt)
+    torch.testing.assert_close(loss1, 0.5 * ((ref1(data["obs"], data["actions"]) - y) ** 2).mean())  # Eq. 6
+    torch.testing.assert_close(loss2, 0.5 * ((ref2(data["obs"], data["actions"]) - y) ** 2).mean())
+    torch.testing.assert_close(q1, ref1(data["obs"], data["actions"]))
+    ref_loss = 0.5 * F.mse_loss(ref1(data["obs"], data["actions"]), y) + 0.5 * F.mse_loss(ref2(data["obs"],
+                                                                                            data["actions"]), y)
+    ref_opt.zero_grad()
+    ref_loss.backward()
+    ref_opt.step()
+    assert_same(params(qf1, qf2), params(ref1, ref2))
+    assert_same(params(actor), actor_before)
 
 
-@pytest.mark.parametrize("script", ["td3", "sf"])
-def test_failed_run_still_writes_summary(script, tmp_path):
-    """An absurd learning rate makes the losses non-finite: the run stops, exits non-zero, and says why."""
-    args = [*TINY, "--total-timesteps", "1500", "--drift", "periodic", "--learning-rate", "1e30"]
-    proc, run_dirs = run_script(script, args, tmp_path / "runs")
-    assert proc.returncode != 0
-    summary = json.loads((run_dirs[0] / "summary.json").read_text())
-    assert summary["status"] == "failed" and "non-finite" in summary["error"]
-    assert SUMMARY_KEYS <= set(summary) and summary["global_step"] < 1500
+def test_td3_actor_update_ascends_q1_and_steps_only_the_actor(td3):
+    actor, qf1, qf2, *_ = td3_nets(td3)
+    ref_actor, critics_before = copy.deepcopy(actor), params(qf1, qf2)
+    opt, ref_opt = torch.optim.Adam(actor.parameters(), lr=1e-2), torch.optim.Adam(ref_actor.parameters(), lr=1e-2)
+    data = batch()
+    loss = td3.update_actor(data, actor, qf1, opt)
+    ref_loss = -qf1(data["obs"], ref_actor(data["obs"])).mean()  # Q_1 only
+    torch.testing.assert_close(loss, ref_loss.detach())
+    ref_opt.zero_grad()
+    ref_loss.backward()
+    ref_opt.step()
+    assert_same(params(actor), params(ref_actor))
+    assert_same(params(qf1, qf2), critics_before)
+
+
+def test_td3_sc_critic_update_is_the_gradient_step_then_the_chain_step():
+    """The order of Algorithm 1: u_1^{t+1/2} from Adam, then Eqs. 12-14 (reversing the two fails this test)."""
+    td3_sc = load_script("td3_sc")
+    actor, qf1, qf2, *_ = td3_nets(td3_sc)
+    ref1, ref2 = copy.deepcopy(qf1), copy.deepcopy(qf2)
+    opt = torch.optim.Adam([*qf1.parameters(), *qf2.parameters()], lr=1e-2)
+    ref_opt = torch.optim.Adam([*ref1.parameters(), *ref2.parameters()], lr=1e-2)
+    cons, ref_cons = Consolidation([*qf1.parameters(), *qf2.parameters()], 3), \
+        Consolidation([*ref1.parameters(), *ref2.parameters()], 3)
+    for seed in range(3):
+        data, y = batch(seed=seed), torch.randn(6)
+        td3_sc.update_critics(data, y, qf1, qf2, opt, cons)
+        ref_loss = 0.5 * F.mse_loss(ref1(data["obs"], data["actions"]), y) + \
+            0.5 * F.mse_loss(ref2(data["obs"], data["actions"]), y)
+        ref_opt.zero_grad()
+        ref_loss.backward()
+        ref_opt.step()
+        ref_cons.step()
+    assert_same(params(qf1, qf2), params(ref1, ref2))
+    torch.testing.assert_close(cons.rows(), ref_cons.rows(), rtol=0, atol=0)
+    assert (cons.distances() > 0).all()
 
 
 # ---------------------------------------------------------------------------------------------------------------
-# Pieces: n-step returns, Q = psi . w, what SC consolidates (the sibling diff is in test_siblings.py)
+# SF's updates, by hand
+# ---------------------------------------------------------------------------------------------------------------
+def sf_nets(module, seed=0):
+    torch.manual_seed(seed)
+    actor, net = module.Actor(3 + 4, 2, 8), module.SFNetwork(3, 2, 4, 8)
+    w = torch.nn.Parameter(torch.randn(4))
+    return actor, net, w, copy.deepcopy(actor), copy.deepcopy(net.heads)
+
+
+def test_sf_target_is_the_clipped_double_q_of_the_target_heads_on_the_live_features(sf):
+    actor, net, w, target_actor, target_heads = sf_nets(sf)
+    for p in target_heads[1].parameters():
+        p.data.mul_(3.0)
+    data = batch()
+    y = sf.td_target(data, target_actor, net, target_heads, w.detach(), policy_noise=0.5, noise_clip=0.0)
+    w_unit = w.detach() / w.detach().norm()
+    a_next = target_actor(torch.cat([data["next_obs"], w_unit.expand(6, -1)], 1))
+    h = net.feature_task(torch.cat([data["next_obs"], w_unit.expand(6, -1), a_next], 1))  # live feature net
+    q1, q2 = target_heads[0](h) @ w.detach(), target_heads[1](h) @ w.detach()  # Q = psi^T w (Eq. 2)
+    torch.testing.assert_close(y, data["returns"] + data["discounts"] * torch.minimum(q1, q2))
+
+
+def test_sf_psi_update_trains_the_sf_side_only(sf):
+    """L_psi (Eq. 6) steps the feature-task net and the heads; w and the actor are constants there."""
+    actor, net, w, *_ = sf_nets(sf)
+    ref, w_before, actor_before = copy.deepcopy(net), w.detach().clone(), params(actor)
+    opt, ref_opt = torch.optim.Adam(net.parameters(), lr=1e-2), torch.optim.Adam(ref.parameters(), lr=1e-2)
+    data, y = batch(), torch.randn(6)
+    _, loss1, _ = sf.update_sf(data, y, net, w, opt)
+    q1, q2 = ref(data["obs"], data["actions"], w.detach())
+    torch.testing.assert_close(loss1, 0.5 * ((q1 - y) ** 2).mean())
+    ref_opt.zero_grad()
+    (0.5 * F.mse_loss(q1, y) + 0.5 * F.mse_loss(q2, y)).backward()
+    ref_opt.step()
+    assert_same(params(net), params(ref))
+    assert w.grad is None and torch.equal(w.detach(), w_before)
+    assert_same(params(actor), actor_before)
+
+
+def test_sf_reward_loss_trains_only_w_through_stop_gradient_features(sf):
+    """L_w (Eq. 5) = 0.5 (r_{t+1} - phi_bar(s_{t+1}, pi(s_{t+1}))^T w)^2: no gradient reaches phi or the actor."""
+    actor, net, w, *_ = sf_nets(sf)
+    before = params(net, actor)
+    w_ref = torch.nn.Parameter(w.detach().clone())
+    opt, ref_opt = torch.optim.Adam([w], lr=1e-2), torch.optim.Adam([w_ref], lr=1e-2)
+    data = batch()
+    loss = sf.update_w(data, net, actor, w, opt)
+    s1, w_unit = data["next_obs_1"], w_ref.detach() / w_ref.detach().norm()
+    a1 = actor(torch.cat([s1, w_unit.expand(6, -1)], 1))
+    phi = F.normalize(net.feature_task(torch.cat([s1, w_unit.expand(6, -1), a1], 1)), dim=1).detach()
+    ref_loss = 0.5 * ((data["rewards"] - phi @ w_ref) ** 2).mean()
+    torch.testing.assert_close(loss, ref_loss.detach())
+    ref_opt.zero_grad()
+    ref_loss.backward()
+    ref_opt.step()
+    torch.testing.assert_close(w.detach(), w_ref.detach(), rtol=0, atol=0)
+    assert all(p.grad is None for p in [*net.parameters(), *actor.parameters()])  # the stop-gradient
+    assert_same(params(net, actor), before)
+
+
+def test_sf_actor_update_ascends_q1_and_steps_only_the_actor(sf):
+    actor, net, w, *_ = sf_nets(sf)
+    ref_actor, sf_before = copy.deepcopy(actor), params(net)
+    opt, ref_opt = torch.optim.Adam(actor.parameters(), lr=1e-2), torch.optim.Adam(ref_actor.parameters(), lr=1e-2)
+    data = batch()
+    sf.update_actor(data, actor, net, w, opt)
+    w_unit = w.detach() / w.detach().norm()
+    ref_loss = -net(data["obs"], ref_actor(torch.cat([data["obs"], w_unit.expand(6, -1)], 1)), w.detach())[0].mean()
+    ref_opt.zero_grad()
+    ref_loss.backward()
+    ref_opt.step()
+    assert_same(params(actor), params(ref_actor))
+    assert_same(params(net), sf_before)
+    assert w.grad is None
+
+
+def test_sf_sc_psi_update_is_the_gradient_step_then_the_chain_step():
+    sf_sc = load_script("sf_sc")
+    actor, net, w, *_ = sf_nets(sf_sc)
+    ref = copy.deepcopy(net)
+    opt, ref_opt = torch.optim.Adam(net.parameters(), lr=1e-2), torch.optim.Adam(ref.parameters(), lr=1e-2)
+    cons, ref_cons = Consolidation(list(net.parameters()), 3), Consolidation(list(ref.parameters()), 3)
+    for seed in range(3):
+        data, y = batch(seed=seed), torch.randn(6)
+        sf_sc.update_sf(data, y, net, w, opt, cons)
+        q1, q2 = ref(data["obs"], data["actions"], w.detach())
+        ref_opt.zero_grad()
+        (0.5 * F.mse_loss(q1, y) + 0.5 * F.mse_loss(q2, y)).backward()
+        ref_opt.step()
+        ref_cons.step()
+    assert_same(params(net), params(ref))
+    torch.testing.assert_close(cons.rows(), ref_cons.rows(), rtol=0, atol=0)
+
+
+def test_q_is_psi_dot_w(sf):
+    torch.manual_seed(0)
+    net = sf.SFNetwork(obs_dim=5, act_dim=2, feature_dim=10, hidden_dim=16)
+    x, a, w = torch.randn(4, 5), torch.rand(4, 2) * 2 - 1, torch.randn(10)
+    q1, q2 = net(x, a, w)
+    h = net.feature_task(torch.cat([x, (w / w.norm()).expand(4, -1), a], 1))
+    torch.testing.assert_close(net.features(x, w / w.norm(), a), h)
+    torch.testing.assert_close(q1, net.heads[0](h) @ w)
+    torch.testing.assert_close(q2, net.heads[1](h) @ w)
+    # h sees only the direction of w, Q uses the raw w: doubling w doubles Q
+    torch.testing.assert_close(net(x, a, 2 * w)[0], 2 * q1)
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# Pieces: n-step returns, the buffer's state, the progress line, what the scripts share
 # ---------------------------------------------------------------------------------------------------------------
 class _Indices:
     """Stands in for the buffer's generator so that sample() returns chosen indices."""
@@ -158,15 +277,15 @@ class _Indices:
 
 
 def nstep(rb, idx):
-    rb.rng = _Indices(idx)
+    rng, rb.rng = rb.rng, _Indices(idx)
     d = rb.sample(len(idx))
+    rb.rng = rng
     return d["returns"], d["next_obs"][:, 0], d["discounts"]
 
 
-def test_nstep_returns_by_hand():
-    ReplayBuffer = load_script("td3").ReplayBuffer
+def test_nstep_returns_by_hand(td3):
     g = 0.5
-    rb = ReplayBuffer(size=10, obs_dim=1, act_dim=1, n_step=3, gamma=g, seed=0)
+    rb = td3.ReplayBuffer(size=10, obs_dim=1, act_dim=1, n_step=3, gamma=g, seed=0)
     # episode A: entries 0-1, truncated at 1; B: 2-4, terminal at 4; C: 5-6, still running (6 is the newest)
     steps = [(1, False, False), (2, False, True), (4, False, False), (8, False, False), (16, True, False),
              (32, False, False), (64, False, False)]
@@ -176,13 +295,13 @@ def test_nstep_returns_by_hand():
     np.testing.assert_allclose(returns, [1 + g * 2, 2, 4 + g * 8 + g**2 * 16, 8 + g * 16, 16, 32 + g * 64, 64])
     np.testing.assert_array_equal(next_obs, [101, 101, 104, 104, 104, 106, 106])  # truncation: its stored next_obs
     np.testing.assert_allclose(discounts, [g**2, g, 0, 0, 0, g**2, g])  # terminal: no bootstrap; gamma^k used
-    # one-step fields (sf.py's reward loss): the sampled step's own reward and next observation
+    rb.rng = _Indices(range(7))  # one-step fields (the reward loss): the sampled step's own reward and next obs
     d = rb.sample(7)
     np.testing.assert_array_equal(d["rewards"], [s[0] for s in steps])
     np.testing.assert_array_equal(d["next_obs_1"][:, 0], 100 + np.arange(7))
 
-    # full n-step windows, and the ring: after wrapping, the newest entry (the write head - 1) stops the sum and
-    # the oldest entries are never read as if they followed it
+    # the ring: after wrapping, the newest entry (the write head - 1) stops the sum and the oldest entries are
+    # never read as if they followed it
     for i in range(7, 13):  # entries 7..9 then 0..2 (overwritten), one long episode
         rb.add([i], [100 + i], [0.0], 1.0, False, False)
     returns, next_obs, discounts = nstep(rb, [7, 8, 9, 1, 2, 3])
@@ -192,56 +311,303 @@ def test_nstep_returns_by_hand():
     assert len(rb) == 10
 
 
-def test_buffer_and_loop_code_shared():
-    """td3.py and sf.py share the buffer, the actor, the evaluation and the summary code."""
-    import inspect
+@pytest.mark.parametrize("filled", [7, 13])  # part-filled, and wrapped
+def test_buffer_state_dict_round_trip_continues_identically(td3, filled):
+    rb = td3.ReplayBuffer(size=10, obs_dim=2, act_dim=1, n_step=3, gamma=0.9, seed=5)
+    for i in range(filled):
+        rb.add([i, -i], [i + 1, -i], [0.1 * i], float(i), i % 5 == 4, i % 7 == 6)
+    rb.sample(4)  # the sampler has moved
+    state = rb.state_dict()
+    other = td3.ReplayBuffer(size=10, obs_dim=2, act_dim=1, n_step=3, gamma=0.9, seed=99)
+    other.load_state_dict(state)
+    assert len(other) == len(rb)
+    for _ in range(3):
+        a, b = rb.sample(8), other.sample(8)
+        for key in a:
+            np.testing.assert_array_equal(a[key], b[key], err_msg=key)
+        rb.add([1, 1], [2, 2], [0.5], 1.0, False, False)
+        other.add([1, 1], [2, 2], [0.5], 1.0, False, False)
 
-    td3, sf = load_script("td3"), load_script("sf")
-    for name in ("ReplayBuffer", "Actor", "evaluate", "write_summary", "soft_update", "paper_budget"):
+
+def test_progress_eta_uses_the_rate_of_the_current_phase(td3):
+    """10,000 random steps at 1000 steps/s, then learning at 10 steps/s: the ETA is (remaining) / 10, not the
+    whole-run average; the random phase says when learning starts; '-' before the first episode."""
+    progress = td3.Progress(total=110_000, learning_starts=10_000)
+    t0, _ = progress.marks[0]
+    line = progress.line(5000, None, t0 + 5)
+    assert "SPS 1000" in line and "learning starts in 0:00:05" in line and line.endswith("last episodic return -")
+    progress.line(10_000, 12.0, t0 + 10)
+    progress.line(10_010, 12.0, t0 + 11)  # learning starts: the fast phase is forgotten
+    line = progress.line(10_100, 12.5, t0 + 20)
+    assert "SPS 10 " in line and "ETA 2:46:30" in line and "last episodic return 12.5" in line  # 99,900 / 10
+    assert "nan" not in progress.line(10_200, None, t0 + 30)
+
+
+def test_buffer_and_loop_code_shared(td3, sf):
+    """td3.py and sf.py share the buffer, the actor, the evaluation, checkpointing and the progress line."""
+    for name in ("ReplayBuffer", "Actor", "evaluate", "write_summary", "soft_update", "paper_budget",
+                 "save_checkpoint", "Progress", "hms", "fail"):
         assert inspect.getsource(getattr(td3, name)) == inspect.getsource(getattr(sf, name)), name
 
 
-def test_q_is_psi_dot_w():
-    sf = load_script("sf")
-    torch.manual_seed(0)
-    net = sf.SFNetwork(obs_dim=5, act_dim=2, sf_dim=10, hidden_dim=16)
-    x, a, w = torch.randn(4, 5), torch.rand(4, 2) * 2 - 1, torch.randn(10)
-    q1, q2 = net(x, a, w)
-    h = net.feature_task(torch.cat([x, (w / w.norm()).expand(4, -1), a], 1))
-    torch.testing.assert_close(net.features(x, w / w.norm(), a), h)
-    torch.testing.assert_close(q1, net.heads[0](h) @ w)
-    torch.testing.assert_close(q2, net.heads[1](h) @ w)
-    # h sees only the direction of w, Q uses the raw w: doubling w doubles Q
-    torch.testing.assert_close(net(x, a, 2 * w)[0], 2 * q1)
-    # target heads on the live feature net's h
-    target = [torch.nn.Linear(10, 10), torch.nn.Linear(10, 10)]
-    torch.testing.assert_close(net(x, a, w, target)[1], target[1](h) @ w)
-    phi = torch.nn.functional.normalize(h, dim=1)
-    torch.testing.assert_close(phi.norm(dim=1), torch.ones(4))
+def test_checkpoint_write_is_atomic(td3, tmp_path, monkeypatch):
+    path = tmp_path / "checkpoint.pt"
+    td3.save_checkpoint(path, {"step": 1})
+
+    def crash(obj, f):
+        open(f, "wb").write(b"half a file")
+        raise OSError("disk full")
+
+    monkeypatch.setattr(td3.torch, "save", crash)
+    with pytest.raises(OSError):
+        td3.save_checkpoint(path, {"step": 2})
+    assert torch.load(path) == {"step": 1}  # the previous checkpoint survives
 
 
-@pytest.mark.parametrize("script,side", [("sf_sc", ["sf"]), ("td3_sc", ["qf1", "qf2"])])
-def test_sc_consolidates_exactly_the_right_params(script, side, tmp_path_factory):
-    """SF+SC: the feature-task net and both SF heads, not the actor, not w; TD3+SC: both critics."""
+# ---------------------------------------------------------------------------------------------------------------
+# The scripts, run as a user runs them
+# ---------------------------------------------------------------------------------------------------------------
+_RUNS = {}
+
+
+def tiny_run(script, drift, tmp_path_factory, extra=()):
+    """One tiny run per (script, drift, extra), cached for the module."""
+    key = (script, drift, tuple(extra))
+    if key not in _RUNS:
+        runs_dir = tmp_path_factory.mktemp(f"{script}_{drift}")
+        proc, dirs = run_script(script, [*TINY, "--drift", drift, *extra], runs_dir)
+        assert proc.returncode == 0, proc.stderr[-3000:]
+        assert len(dirs) == 1, dirs
+        _RUNS[key] = (proc, dirs[0], summary(dirs[0]))
+    return _RUNS[key]
+
+
+def values(tags, tag):
+    return [v for _, v in tags[tag]]
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("drift", DRIFTS)
+@pytest.mark.parametrize("script", SCRIPTS)
+def test_smoke_run(script, drift, tmp_path_factory):
+    extra = ["--save-model"] if drift == "periodic" else []
+    proc, run_dir, s = tiny_run(script, drift, tmp_path_factory, extra)
+    assert SUMMARY_KEYS <= set(s)
+    assert s["status"] == "ok" and s["error"] is None and s["device"] == "cpu"
+    assert s["global_step"] == 2000 and s["eval_steps"] == [1000, 2000] and s["n_updates"] == 750
+    numbers = [s[k] for k in ("final_eval_return", "auc", "sps", "wall_time_s")] + s["eval_returns"]
+    assert all(isinstance(x, float) and math.isfinite(x) for x in numbers), numbers
+    assert s["physics_errors"] == 0
+    assert s["args"]["drift"] == drift and s["args"]["env_id"] == "cheetah"
+    assert not (run_dir / "checkpoint.pt").exists()  # a finished run leaves nothing to resume
+    assert "Traceback" not in proc.stderr and "settotalmass" not in proc.stderr
+
+    tags = scalars(run_dir)
+    expected = BASE_TAGS | (SF_TAGS if script.startswith("sf") else set()) | (SC_TAGS if "_sc" in script else set())
+    assert expected <= set(tags), expected - set(tags)
+    assert not any(tag.startswith("consolidation/") for tag in tags) or "_sc" in script
+    assert all(math.isfinite(v) for tag in tags for v in values(tags, tag))
+    assert set(s["losses"]) == {t for t in expected if t.startswith(("losses/", "consolidation/", "sf/"))}
+    assert s["losses"]["losses/qf_loss"] == pytest.approx(values(tags, "losses/qf_loss")[-1])
+    assert values(tags, "eval/episodic_return") == pytest.approx(s["eval_returns"])
+    assert values(tags, "eval/auc")[-1] == pytest.approx(s["auc"])
+    assert s["auc"] == pytest.approx(0.5 * 1000 * sum(s["eval_returns"]))  # trapezoid, two points
+    drift_values = values(tags, "drift/value")
+    if drift == "none":
+        assert set(drift_values) == {1.0}
+    else:
+        assert len(set(drift_values)) > 1 and all(0.2 - 1e-6 <= v <= 1.8 + 1e-6 for v in drift_values)
+    if "_sc" in script:  # slow variables separate from u_1 once learning starts
+        assert values(tags, f"consolidation/u{K}_distance")[-1] > 0
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("script", SCRIPTS)
+def test_banner_and_last_line(script, tmp_path_factory):
+    proc, run_dir, _ = tiny_run(script, "periodic", tmp_path_factory, ["--save-model"])
+    first, last = proc.stderr.strip().splitlines()[0], proc.stderr.strip().splitlines()[-1]
+    assert first.startswith(f"{script}: cheetah, drift periodic (severe), seed 3, device cpu, hidden 32, batch 32")
+    assert str(run_dir) in first
+    assert last.startswith("done: final eval return") and last.endswith(str(run_dir / "summary.json"))
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("script,saved", [("td3_sc", ("actor", "qf1", "qf2")), ("sf_sc", ("actor", "sf", "w"))])
+def test_save_model_holds_the_live_parameters_only(script, saved, tmp_path_factory):
     _, run_dir, _ = tiny_run(script, "periodic", tmp_path_factory, ["--save-model"])
-    model = torch.load(run_dir / f"{script}.pt", weights_only=True)
-    u = model["consolidation"]["u"]
-    live = torch.cat([p.reshape(-1) for name in side for p in model[name].values()])
-    assert u.shape == (K, live.numel())
-    torch.testing.assert_close(u[0], live, rtol=0, atol=0)  # row 0 is the live parameters, nothing else
-    assert not torch.equal(u[0], u[-1])  # and the chain did move
+    path = run_dir / f"{script}.pt"
+    model = torch.load(path, weights_only=True)
+    assert set(model) == set(saved)  # no chain
+    numel = sum(t.numel() for part in model.values() for t in (part.values() if isinstance(part, dict) else [part]))
+    assert path.stat().st_size < 4 * numel + 50_000  # fp32 live params plus the zip's bookkeeping
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("script", ["td3", "sf_sc"])
+def test_same_seed_same_numbers(script, tmp_path_factory):
+    _, _, first = tiny_run(script, "periodic", tmp_path_factory, ["--save-model"])
+    proc, dirs = run_script(script, [*TINY, "--drift", "periodic"], tmp_path_factory.mktemp(f"{script}_again"))
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    second = summary(dirs[0])
+    for key in DETERMINISTIC_KEYS:
+        assert first[key] == second[key], key
+
+
+# --- resume, interruption --------------------------------------------------------------------------------------
+LONG = [*TINY, "--total-timesteps", "4000", "--checkpoint-frequency", "1000", "--drift", "periodic"]
+
+
+def wait_for(path, process, timeout=120):
+    deadline = time.time() + timeout
+    while not path.exists():
+        assert process.poll() is None, "the run ended before writing a checkpoint"
+        assert time.time() < deadline
+        time.sleep(0.02)
+
+
+@pytest.fixture(scope="module")
+def uninterrupted(tmp_path_factory):
+    """td3_sc.py and sf.py run through once, with checkpoints on: the reference of the resume tests."""
+    out = {}
+    for script in ("td3_sc", "sf"):
+        proc, dirs = run_script(script, LONG, tmp_path_factory.mktemp(f"{script}_whole"))
+        assert proc.returncode == 0, proc.stderr[-3000:]
+        out[script] = dirs[0]
+    return out
+
+
+def assert_same_run(resumed, reference):
+    a, b = summary(resumed), summary(reference)
+    assert a["status"] == "ok"
+    for key in DETERMINISTIC_KEYS:
+        assert a[key] == b[key], key
+    tags_a, tags_b = scalars(resumed), scalars(reference)
+    assert set(tags_a) == set(tags_b)
+    for tag in tags_b:
+        if tag != "charts/SPS":  # TensorBoard holds each step once: what the killed run logged later is purged
+            assert tags_a[tag] == tags_b[tag], tag
+
+
+@pytest.mark.slow
+def test_killed_run_resumes_to_the_same_numbers(uninterrupted, tmp_path):
+    """td3_sc.py killed (SIGKILL) after a checkpoint, resumed: the same eval returns, losses, chain distances and
+    TensorBoard curves as the run that was never interrupted."""
+    process = start_script("td3_sc", LONG, tmp_path)
+    wait_for(tmp_path, process)
+    (run_dir,) = run_dirs(tmp_path)
+    wait_for(run_dir / "checkpoint.pt", process)
+    process.kill()
+    process.wait()
+    assert summary_status(run_dir) is None  # no summary: killed, not stopped
+    proc, _ = run_script("td3_sc", ["--resume", run_dir], tmp_path)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    assert_same_run(run_dir, uninterrupted["td3_sc"])
+    assert any(k.startswith("consolidation/") for k in summary(run_dir)["losses"])
+
+
+def summary_status(run_dir):
+    return summary(run_dir)["status"] if (run_dir / "summary.json").exists() else None
+
+
+@pytest.mark.slow
+def test_ctrl_c_checkpoints_says_how_to_resume_and_resumes(uninterrupted, tmp_path):
+    process = start_script("sf", LONG, tmp_path)
+    wait_for(tmp_path, process)
+    (run_dir,) = run_dirs(tmp_path)
+    time.sleep(3)
+    process.send_signal(signal.SIGINT)
+    output, _ = process.communicate(timeout=120)
+    assert process.returncode == 130, output[-3000:]
+    assert "Traceback" not in output
+    assert "stopping at the end of this episode" in output
+    assert f"resume with: python algorithms/sf.py --resume {run_dir}" in output
+    s = summary(run_dir)
+    assert s["status"] == "interrupted" and s["global_step"] % 1000 == 0 and s["global_step"] < 4000
+    assert (run_dir / "checkpoint.pt").exists()
+    proc, _ = run_script("sf", ["--resume", run_dir], tmp_path)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    assert_same_run(run_dir, uninterrupted["sf"])
+    proc, _ = run_script("sf", ["--resume", run_dir], tmp_path)  # finished: nothing to resume
+    assert proc.returncode == 2 and "already finished" in proc.stderr
+
+
+@pytest.mark.slow
+def test_sc_checkpoint_holds_the_chain_of_exactly_the_right_params(uninterrupted, tmp_path):
+    """SF+SC consolidates the feature-task net and both SF heads (not the actor, not w); TD3+SC both critics:
+    row 0 of the checkpointed chain is exactly those live parameters."""
+    for script, side in (("sf_sc", ["sf"]), ("td3_sc", ["qf1", "qf2"])):
+        process = start_script(script, LONG, tmp_path / script)
+        wait_for(tmp_path / script, process)
+        (run_dir,) = run_dirs(tmp_path / script)
+        wait_for(run_dir / "checkpoint.pt", process)
+        time.sleep(0.5)  # the atomic rename is complete once the file exists
+        checkpoint = torch.load(run_dir / "checkpoint.pt", weights_only=False)
+        process.kill()
+        process.wait()
+        u = checkpoint["consolidation"]["u"]
+        live = torch.cat([p.reshape(-1) for name in side for p in checkpoint[name].values()])
+        assert u.shape == (K, live.numel()) and u.dtype == torch.float64
+        torch.testing.assert_close(u[0], live.double(), rtol=0, atol=0)
+        assert not torch.equal(u[0], u[-1])  # and the chain did move
+        if script == "sf_sc":
+            assert {k.split(".")[0] for k in checkpoint["sf"]} == {"feature_task", "heads"}
+
+
+# --- bad input and failures ------------------------------------------------------------------------------------
+@pytest.mark.slow
+@pytest.mark.parametrize("script,args,message", [
+    ("sf_sc", ["--env-id", "cheetahh"], "error: unknown env id 'cheetahh'; valid: cheetah, walker, quadruped, "
+                                        "humanoid, fourrooms, or any dm_control domain-task"),
+    ("td3", ["--total-timesteps=-5"], "error: --total-timesteps must be > 0, got -5"),
+    ("sf", ["--batch-size", "64", "--buffer-size", "32"], "error: --batch-size (64) must be <= --buffer-size (32)"),
+    ("td3_sc", ["--num-consolidation-variables", "1"], "error: --num-consolidation-variables must be >= 2, got 1"),
+    ("sf", ["--w-train-frequency", "3"], "error: --w-train-frequency (3) must be a multiple of --train-frequency"),
+    ("td3", ["--resume", "no/such/run"], "error: --resume no/such/run: no checkpoint.pt in that folder"),
+    ("td3", ["--drift", "sideways"], "periodic, nonperiodic, ou, none"),  # tyro lists the choices
+])
+def test_bad_input_one_line_exit_2_no_run_folder(script, args, message, tmp_path):
+    proc, dirs = run_script(script, ["--env-id", "cheetah", *args], tmp_path / "runs", timeout=120)
+    assert proc.returncode == 2, proc.stderr[-2000:]
+    assert message in proc.stderr.replace("\n", " ") or message in proc.stderr
+    assert "Traceback" not in proc.stderr
+    assert dirs == []  # refused before any work
     if script == "sf_sc":
-        assert set(model) == {"actor", "sf", "w", "consolidation"}
-        assert {k.split(".")[0] for k in model["sf"]} == {"feature_task", "heads"}
+        assert "did you mean 'cheetah'" in proc.stderr and "walker-walk," not in proc.stderr  # not 60 ids
 
 
+@pytest.mark.slow
+def test_track_needs_wandb_or_runs_offline(tmp_path):
+    try:
+        import wandb  # noqa: F401
+    except ImportError:
+        proc, dirs = run_script("td3", [*TINY, "--track"], tmp_path / "runs", timeout=120)
+        assert proc.returncode == 2 and "error: --track needs Weights and Biases: pip install wandb" in proc.stderr
+        assert dirs == []
+        pytest.skip("wandb is not installed: only the refusal is checked")
+    import os
+    os.environ["WANDB_MODE"] = "offline"
+    proc, dirs = run_script("td3", [*TINY, "--track", "--total-timesteps", "1000"], tmp_path / "runs")
+    assert proc.returncode == 0, proc.stderr[-3000:]
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("script", ["td3", "sf"])
+def test_failed_run_still_writes_summary(script, tmp_path):
+    """An absurd learning rate makes the losses non-finite: the run stops, exits non-zero, and says why."""
+    args = [*TINY, "--total-timesteps", "1500", "--drift", "periodic", "--learning-rate", "1e30"]
+    proc, dirs = run_script(script, args, tmp_path / "runs")
+    assert proc.returncode not in (0, 2)
+    s = summary(dirs[0])
+    assert s["status"] == "failed" and "non-finite" in s["error"]
+    assert SUMMARY_KEYS <= set(s) and s["global_step"] < 1500
+
+
+@pytest.mark.slow
 def test_script_runs_when_copied_next_to_the_shared_modules(tmp_path):
     """The design promise: copy one script with envs.py and consolidation.py anywhere and run it there."""
-    import shutil
-
     for path in (ROOT / "algorithms" / "sf_sc.py", ROOT / "envs.py", ROOT / "consolidation.py"):
         shutil.copy(path, tmp_path)
     args = [*TINY, "--total-timesteps", "1000", "--eval-frequency", "1000"]  # later flags win in tyro
     proc, (run_dir,) = run_script("sf_sc", args, tmp_path / "runs", cwd=tmp_path)
     assert proc.returncode == 0, proc.stderr[-3000:]
-    assert json.loads((run_dir / "summary.json").read_text())["status"] == "ok"
+    assert summary(run_dir)["status"] == "ok"

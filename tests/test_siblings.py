@@ -1,28 +1,68 @@
-"""Sibling scripts diff cleanly: each SC script is its base plus the consolidation, and nothing else."""
+"""Sibling scripts diff cleanly: each SC script is its base plus the consolidation, and nothing else.
 
+Outside the module docstring a sibling only adds lines, apart from the few base lines named in EDITABLE (the
+update function that steps the consolidated optimizer gains `consolidation` as its last parameter, and its call);
+inside the docstring the usage lines are the base's with the script name changed.
+"""
+import ast
 import difflib
 from pathlib import Path
 
 import pytest
 
 ALGORITHMS = Path(__file__).resolve().parent.parent / "algorithms"
-PAIRS = [("td3.py", "td3_sc.py"), ("sf.py", "sf_sc.py"), ("dqn.py", "dqn_sc.py"), ("dqn_sf.py", "dqn_sf_sc.py")]
 MAX_CHANGED_LINES = 40
+EDITABLE = {  # (base, sibling): the base lines (by a piece of their text) that the sibling may edit
+    ("td3.py", "td3_sc.py"): ("def update_critics(", "= update_critics("),
+    ("sf.py", "sf_sc.py"): ("def update_sf(", "= update_sf("),
+    ("dqn.py", "dqn_sc.py"): ("def update_q(", "= update_q("),
+    ("dqn_sf.py", "dqn_sf_sc.py"): ("def update_sf(", "= update_sf("),
+}
 
 
-def changed_lines(a, b):
-    diff = difflib.unified_diff((ALGORITHMS / a).read_text().splitlines(), (ALGORITHMS / b).read_text().splitlines(),
-                                lineterm="", n=0)
-    return [line for line in diff if line[:1] in "+-" and not line.startswith(("+++", "---"))]
+def lines(name):
+    return (ALGORITHMS / name).read_text().splitlines()
 
 
-@pytest.mark.parametrize("base, method", PAIRS)
-def test_sc_script_differs_from_its_base_only_by_the_method(base, method):
-    changes = changed_lines(base, method)
-    assert len(changes) <= MAX_CHANGED_LINES, f"diff {base} {method}: {len(changes)} changed lines\n" + "\n".join(changes)
-    added = "\n".join(line for line in changes if line.startswith("+"))
-    assert "Consolidation(" in added and ".step()" in added  # the method is what the diff shows
+def docstring_end(name):
+    """Index of the first line after the module docstring."""
+    return ast.parse((ALGORITHMS / name).read_text()).body[0].end_lineno
 
 
-def test_the_diff_counter_counts():
-    assert changed_lines("td3.py", "td3.py") == []
+def diff(a, b, start_a=0, start_b=0):
+    """(removed base lines, added sibling lines) of the unified diff, each as (line number, text)."""
+    la, lb = lines(a)[start_a:], lines(b)[start_b:]
+    removed, added = [], []
+    for tag, i1, i2, j1, j2 in difflib.SequenceMatcher(None, la, lb, autojunk=False).get_opcodes():
+        removed += [(start_a + i + 1, la[i]) for i in range(i1, i2) if tag in ("replace", "delete")]
+        added += [(start_b + j + 1, lb[j]) for j in range(j1, j2) if tag in ("replace", "insert")]
+    return removed, added
+
+
+@pytest.mark.parametrize("base, method", EDITABLE)
+def test_sc_script_is_its_base_plus_the_method(base, method):
+    removed, added = diff(base, method)
+    assert len(removed) + len(added) <= MAX_CHANGED_LINES, f"diff {base} {method}: {len(removed) + len(added)} lines"
+    added_text = "\n".join(text for _, text in added)
+    assert "Consolidation(" in added_text and "consolidation.step()" in added_text  # the method is what it shows
+
+    outside, _ = diff(base, method, docstring_end(base), docstring_end(method))
+    allowed = EDITABLE[base, method]
+    edited = [(n, text) for n, text in outside if not any(piece in text for piece in allowed)]
+    assert not edited, f"{method} edits base lines of {base} outside the docstring (add lines instead): {edited}"
+    assert len(outside) <= len(allowed), outside
+
+
+@pytest.mark.parametrize("base, method", EDITABLE)
+def test_usage_lines_are_the_same_but_for_the_script_name(base, method):
+    def usage(name):
+        doc = lines(name)[: docstring_end(name)]
+        return [line.replace(f"algorithms/{name}", "algorithms/X") for line in doc if "python algorithms/" in line]
+
+    assert usage(base) and usage(base) == usage(method)
+
+
+def test_the_diff_counts_and_sees_edits():
+    assert diff("td3.py", "td3.py") == ([], [])
+    removed, added = diff("td3.py", "sf.py")  # a different algorithm: many edited lines
+    assert len(removed) > 20 and len(added) > 20
