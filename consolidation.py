@@ -12,14 +12,17 @@ the optimizer updates in place; `net.state_dict()` therefore holds u_1 only. The
 fp32, pulls below half an ulp of a weight round to zero (an all-fp32 chain kept none of u_7's and u_8's change
 over 100 steps, and was 1.5-7 % off on u_1..u_8 after 100k). In float64 every row's cumulative change over
 100k steps at K = 9 matches an exact float64 chain to 3e-5, the rest being u_1's own fp32 rounding
-(tests/test_consolidation.py).
+(tests/test_consolidation.py). The price, on a CPU: the step takes about 2x as long as in fp32, and about
+as long as a batch-256 gradient update of the humanoid SF side (benchmarks/consolidation_overhead.py).
+`exact=False` keeps u_2..u_K in the params' dtype, the chain as it was before: faster, wrong on the slow rows.
 
 One `step()` is U <- U + L U on U = [u_1^{t+1/2}; u_2^t; ...; u_K^t], every row from the old values (Jacobi,
-as Eqs. 12-14 are written), in float64: u_1^{t+1/2} is read from `live`, and u_1^{t+1} is rounded once into it.
-L is tridiagonal, so L U is three diagonals times shifted rows: four vectorised ops, no loop over variables or
-parameters. On a CPU the columns go in blocks of 2^16, which stay in cache (at K = 9, 2.5x faster than whole
-rows, and as fast as the all-fp32 step); on a GPU there is one block. The step reads only the three diagonals
-of L, taken in __init__: a chain without backflow into u_1 would zero row 0 of L before they are taken.
+as Eqs. 12-14 are written), in the dtype of u_2..u_K: u_1^{t+1/2} is read from `live`, and u_1^{t+1} is
+rounded once into it.
+L is tridiagonal, so L U is three diagonals times shifted rows: four vectorised ops over the whole block, no
+loop over variables or parameters (a loop over cache-sized column blocks ran up to 2x faster on an idle CPU
+but up to 10x slower on an oversubscribed one). The step reads only the three diagonals of L, taken in
+__init__: a chain without backflow into u_1 would zero row 0 of L before they are taken.
 
 Usage (the params must be on their final device and dtype first; the optimizer may be built before or after):
     net.to(device); cons = Consolidation(list(net.parameters()), num_variables=9)
@@ -29,20 +32,19 @@ link; step() then raises. net.load_state_dict, in-place ops and copy.deepcopy(ne
 """
 import torch
 
-CPU_BLOCK = 1 << 16  # columns per block of the CPU step (9 x 2^16 float64 = 4.7 MB, stays in cache)
-
 
 class Consolidation:
     """The chain u_1..u_K over `params`, flattened in parameter order (N entries per variable).
 
     live       (N,) u_1: the live parameters, flat, in their own dtype (the params are views into it)
-    hidden     (K-1, N) float64: u_2..u_K (writable in place, e.g. `cons.hidden[0] = ...` sets u_2)
+    hidden     (K-1, N) float64 (the params' dtype if exact=False): u_2..u_K, one fixed tensor, writable in
+               place (`cons.hidden[0] = ...` sets u_2)
     rows()     (K, N) float64 copy of the whole chain, row 0 = live
     L, matrix  (K, K) float64 on the params' device: L of the step, and I + L
     C, g       (K,) float64: capacities C_1..C_K and flows g_{1,2}..g_{K,K+1}
     """
 
-    def __init__(self, params, num_variables=9, g12=0.125, c1=2.0, lr=1.0):
+    def __init__(self, params, num_variables=9, g12=0.125, c1=2.0, lr=1.0, exact=True):
         self.params = list(params)
         K = num_variables
         if not isinstance(K, int) or K < 2:
@@ -54,8 +56,9 @@ class Consolidation:
             raise ValueError("params must be a non-empty list of tensors sharing one dtype and device")
         if len({id(p) for p in self.params}) != len(self.params):
             raise ValueError("params must not repeat a tensor (each gets its own slice of the chain)")
-        self.num_variables, self.g12, self.c1, self.lr = K, g12, c1, lr
+        self.num_variables, self.g12, self.c1, self.lr, self.exact = K, g12, c1, lr, exact
         device = self.params[0].device
+        chain_dtype = torch.float64 if exact else self.params[0].dtype  # of u_2..u_K and of the step
 
         k = torch.arange(K, dtype=torch.float64)
         self.C = c1 * 2.0**k  # capacities C_1..C_K (beaker sizes)
@@ -69,19 +72,17 @@ class Consolidation:
         L[idx[1:], idx[1:]] -= L[idx[1:], idx[:-1]]  # outflow to u_{k-1} (no such term for k = 1, Eq. 12)
         self.L = L.to(device)
         self.matrix = torch.eye(K, dtype=torch.float64, device=device) + self.L  # I + L, for readers and tests
-        self._diag, self._lower, self._upper = (torch.diagonal(self.L, d).clone()[:, None] for d in (0, -1, 1))
+        self._diag, self._lower, self._upper = (torch.diagonal(self.L, d).to(chain_dtype)[:, None]
+                                                for d in (0, -1, 1))
 
         numels = [p.numel() for p in self.params]
-        N = sum(numels)
-        block = CPU_BLOCK if device.type == "cpu" else N
         with torch.no_grad():
             self.live = torch.cat([p.detach().reshape(-1) for p in self.params])  # u_1, the params' own dtype
             for p, v in zip(self.params, self.live.split(numels)):
                 p.data = v.view_as(p)  # live param = view into `live`: the optimizer writes u_1^{t+1/2} there
-            # row 0: u_1 in float64 during a step; rows 1..K-1: u_2..u_K, starting equal to the initial params
-            self._u = self.live.to(torch.float64).expand(K, -1).contiguous()
-        out = torch.empty(K, min(block, N), dtype=torch.float64, device=device)  # L U of one block
-        self._blocks = [(self._u[:, s:s + block], out[:, :min(block, N - s)]) for s in range(0, N, block)]
+            # row 0: u_1 during a step; rows 1..K-1: u_2..u_K, starting equal to the initial params
+            self._u = self.live.to(chain_dtype).expand(K, -1).contiguous()
+            self._out = torch.empty_like(self._u)  # preallocated L U
         self.hidden = self._u[1:]
         self._ptrs = [p.data_ptr() for p in self.params]
 
@@ -91,18 +92,18 @@ class Consolidation:
         if any(p.data_ptr() != ptr for p, ptr in zip(self.params, self._ptrs)):
             raise RuntimeError("a parameter no longer views Consolidation.live (was .data re-pointed, e.g. by "
                                "net.to(device)?); build Consolidation after the net is on its final device")
-        self._u[0].copy_(self.live)  # u_1^{t+1/2} as the optimizer left it (exact in float64)
-        for b, out in self._blocks:  # b: all K rows of a block of columns; out: its L U
-            # L U, every entry from the old U (Jacobi); the small flows are kept on their own scale, not u's:
-            torch.mul(b, self._diag, out=out)  # -(eta_k g_{k-1,k} + eta_k g_{k,k+1}) u_k
-            out[1:].addcmul_(b[:-1], self._lower)  # + eta_k g_{k-1,k} u_{k-1}  (none for k = 1, Eq. 12)
-            out[:-1].addcmul_(b[1:], self._upper)  # + eta_k g_{k,k+1} u_{k+1}  (u_{K+1} = 0: leak, Eq. 14)
-            b.add_(out)  # Eqs. 12-14
-        self.live.copy_(self._u[0])  # u_1^{t+1}, rounded once into the live params
+        u, out = self._u, self._out
+        u[0].copy_(self.live)  # u_1^{t+1/2} as the optimizer left it (exact in float64 or the same dtype)
+        # L U, every entry from the old U (Jacobi); the small flows are kept on their own scale, not u's:
+        torch.mul(u, self._diag, out=out)  # -(eta_k g_{k-1,k} + eta_k g_{k,k+1}) u_k
+        out[1:].addcmul_(u[:-1], self._lower)  # + eta_k g_{k-1,k} u_{k-1}  (none for k = 1, Eq. 12)
+        out[:-1].addcmul_(u[1:], self._upper)  # + eta_k g_{k,k+1} u_{k+1}  (u_{K+1} = 0: leak, Eq. 14)
+        u.add_(out)  # Eqs. 12-14
+        self.live.copy_(u[0])  # u_1^{t+1}, rounded once into the live params
 
     def rows(self):
         """(K, N) float64 copy of the chain: row 0 is u_1 (the live params, exactly), rows 1..K-1 are u_2..u_K."""
-        return torch.cat([self.live.to(torch.float64)[None], self.hidden])
+        return torch.cat([self.live[None].to(torch.float64), self.hidden.to(torch.float64)])
 
     @torch.no_grad()
     def distances(self):

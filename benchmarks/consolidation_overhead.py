@@ -1,12 +1,14 @@
 """How much does synaptic consolidation cost? (docs/consolidation.md; the paper reports SC as the slowest method.)
 
 (a) Consolidation.step at K = 3, 6, 9 on the paper-size SF side of SF+SC for humanoid, timed side by side
-    (interleaved reps, medians) with one plain copy of the chain's storage (the float64 rows u_2..u_K and the
-    live fp32 u_1) and with the fp32 step used before the slow rows moved to float64 (the whole chain in one
-    fp32 (K, N) block, four vectorised ops; it rounds the slow rows' updates away). Target: <= 3x a copy.
+    (interleaved reps) with one plain copy of the chain's storage (the float64 rows u_2..u_K and the live fp32
+    u_1) and with the step of Consolidation(..., exact=False), the all-fp32 chain used before (same four
+    vectorised ops on fp32 rows; it rounds the slow rows' updates away). Target: <= 3x a copy. For scale,
+    one Adam update of the same parameters on a batch of 256 ("update").
 (b) SPS of sf_sc.py against sf.py (--skip-sps leaves it out; it runs the scripts with their current flags).
 
-    python benchmarks/consolidation_overhead.py [--reps 50] [--device cpu|cuda] [--stat median|min] [--skip-sps]
+    python benchmarks/consolidation_overhead.py [--reps 50] [--device cpu|cuda] [--stat median|min] [--threads T]
+                                                [--skip-sps]
 """
 import argparse
 import os
@@ -42,26 +44,11 @@ def timed(fn, device):
     return time.perf_counter() - t0
 
 
-class Fp32Chain:
-    """The step before float64: u_1..u_K in one fp32 (K, N) block, U <- U + L U in four vectorised ops."""
-
-    def __init__(self, cons):
-        self.u = cons.rows().float()
-        self.out = torch.empty_like(self.u)
-        self.diag, self.lower, self.upper = (torch.diagonal(cons.L, d).float()[:, None] for d in (0, -1, 1))
-
-    def step(self):
-        torch.mul(self.u, self.diag, out=self.out)
-        self.out[1:].addcmul_(self.u[:-1], self.lower)
-        self.out[:-1].addcmul_(self.u[1:], self.upper)
-        self.u.add_(self.out)
-
-
 def step_vs_copy(K, reps, device, stat=statistics.median):
-    """N, and `stat` (median or min) of the seconds of Consolidation.step, the old fp32 step and one copy."""
+    """N, and `stat` (median or min) of the seconds of the step (exact), the fp32 step, one copy, one update."""
     net = sf_side(device)  # on its final device before Consolidation (the params become views of its buffer)
     cons = Consolidation(list(net.parameters()), num_variables=K)
-    fp32 = Fp32Chain(cons)
+    fp32 = Consolidation(list(sf_side(device).parameters()), num_variables=K, exact=False)
     src = (cons.hidden.clone(), cons.live.clone())
     dst = tuple(torch.empty_like(t) for t in src)
 
@@ -69,12 +56,21 @@ def step_vs_copy(K, reps, device, stat=statistics.median):
         for d, s in zip(dst, src):
             d.copy_(s)
 
-    fns = (cons.step, fp32.step, copy)
+    opt = torch.optim.Adam(net.parameters(), lr=3e-4)
+    x = torch.randn(256, OBS_DIM + W_DIM + ACT_DIM, device=device)
+
+    def update():  # for scale: one Adam step of the SF side on a batch of 256 (forward, backward, step)
+        h = net[0](x)
+        opt.zero_grad()
+        sum(head(h).square().mean() for head in net[1:]).backward()
+        opt.step()
+
+    fns = (cons.step, fp32.step, copy, update)
     for _ in range(3):  # warm up allocator / kernels
         for fn in fns:
             fn()
-    times = [[], [], []]
-    for _ in range(reps):  # interleaved so all three see the same machine load
+    times = [[], [], [], []]
+    for _ in range(reps):  # interleaved so all see the same machine load
         for t, fn in zip(times, fns):
             t.append(timed(fn, device))
     return cons.live.numel(), *(stat(t) for t in times)
@@ -127,20 +123,24 @@ def main():
     parser.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
     parser.add_argument("--stat", choices=("median", "min"), default="median",
                         help="statistic over the reps (min: the machine's least disturbed rep, on a shared machine)")
+    parser.add_argument("--threads", type=int, default=None, help="torch CPU threads (default: torch's own)")
     parser.add_argument("--skip-sps", action=argparse.BooleanOptionalAction, default=False,
                         help="skip part (b), the SPS comparison of sf_sc.py against sf.py")
     args = parser.parse_args()
     device = torch.device(args.device)
-    print(f"(a) Consolidation.step (u_2..u_K in float64) vs one copy of its storage and vs the old all-fp32 step; "
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    stat = {"median": statistics.median, "min": min}[args.stat]
+    print(f"(a) Consolidation.step (u_2..u_K in float64) vs one copy of its storage and vs exact=False (fp32); "
           f"device={device}, threads={torch.get_num_threads()}, {args.stat} of {args.reps} reps")
-    print(f"{'K':>2} {'N':>9} {'step ms':>9} {'fp32 ms':>9} {'copy ms':>9} {'step/copy':>9} {'step/fp32':>9}")
+    print(f"{'K':>2} {'N':>9} {'step ms':>9} {'fp32 ms':>9} {'copy ms':>9} {'update ms':>9} {'step/copy':>9} "
+          f"{'step/fp32':>9} {'step/update':>11}")
     ratios = {}
     for K in (3, 6, 9):
-        stat = {"median": statistics.median, "min": min}[args.stat]
-        N, t_step, t_fp32, t_copy = step_vs_copy(K, args.reps, device, stat)
+        N, t_step, t_fp32, t_copy, t_update = step_vs_copy(K, args.reps, device, stat)
         ratios[K] = t_step / t_copy
-        print(f"{K:>2} {N:>9} {t_step * 1e3:>9.3f} {t_fp32 * 1e3:>9.3f} {t_copy * 1e3:>9.3f} "
-              f"{ratios[K]:>8.2f}x {t_step / t_fp32:>8.2f}x")
+        print(f"{K:>2} {N:>9} {t_step * 1e3:>9.3f} {t_fp32 * 1e3:>9.3f} {t_copy * 1e3:>9.3f} {t_update * 1e3:>9.3f} "
+              f"{ratios[K]:>8.2f}x {t_step / t_fp32:>8.2f}x {t_step / t_update:>10.2f}x")
     print("step/copy:", ", ".join(f"K={K}: {r:.2f}x" for K, r in ratios.items()),
           "(target <= 3x)" if max(ratios.values()) <= 3 else "(ABOVE the 3x target)")
     if not args.skip_sps:

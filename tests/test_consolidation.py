@@ -10,7 +10,6 @@ import torch
 import torch.nn as nn
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
-import consolidation  # noqa: E402
 from consolidation import Consolidation  # noqa: E402
 
 
@@ -129,6 +128,30 @@ def test_slow_rows_keep_sub_fp32_ulp_pulls():
     assert (rel_err < 1e-3).all(), rel_err  # ... kept all the same
 
 
+def test_exact_false_is_the_all_fp32_chain():
+    # exact=False: u_2..u_K in the params' dtype, bitwise the fp32 (K, N) step U <- U + L U of before, which
+    # leaves u_7 and u_8 where they started in the 100-step run above
+    K = 9
+    gen = torch.Generator().manual_seed(1)
+    w0 = torch.rand(64, generator=gen) * 0.2 - 0.1
+    p = w0.clone()
+    c = Consolidation([p], num_variables=K, exact=False)
+    assert c.hidden.dtype == torch.float32 and c.rows().dtype == torch.float64
+    U = w0.expand(K, -1).clone()  # the old all-fp32 block, row 0 = u_1
+    diag, lower, upper = (torch.diagonal(c.L, d).float()[:, None] for d in (0, -1, 1))
+    for _ in range(100):
+        push = torch.randn(64, generator=gen) * 1e-3
+        p.add_(push)
+        c.step()
+        U[0].add_(push)
+        LU = U * diag
+        LU[1:] += U[:-1] * lower
+        LU[:-1] += U[1:] * upper
+        U += LU
+    assert torch.equal(c.rows(), U.double()) and torch.equal(p, U[0])
+    assert torch.equal(c.hidden[5:7], w0.expand(2, -1))  # u_7, u_8: every pull rounded away
+
+
 @pytest.mark.parametrize("opt_name", ["sgd", "adam"])
 @pytest.mark.parametrize("optimizer_first", [False, True])
 def test_gradient_step_on_live_params_is_seen_as_u1_half(opt_name, optimizer_first):
@@ -209,10 +232,11 @@ def test_only_the_leak_changes_the_capacity_weighted_total():
             assert torch.allclose(c.C @ c.rows() - total_before, -lr * c.g[-1] * uK, rtol=0, atol=1e-12)
 
 
-def test_state_dict_round_trip_is_bitwise_and_restores_the_live_params():
+@pytest.mark.parametrize("exact", [True, False])
+def test_state_dict_round_trip_is_bitwise_and_restores_the_live_params(exact):
     torch.manual_seed(0)
     net = nn.Sequential(nn.Linear(3, 4), nn.ReLU(), nn.Linear(4, 2))
-    c = Consolidation(list(net.parameters()), num_variables=6)
+    c = Consolidation(list(net.parameters()), num_variables=6, exact=exact)
     opt = torch.optim.SGD(net.parameters(), lr=0.1)
     for _ in range(5):
         opt.zero_grad()
@@ -223,7 +247,8 @@ def test_state_dict_round_trip_is_bitwise_and_restores_the_live_params():
     assert set(sd) == {"u", "num_variables", "g12", "c1", "lr"}
     assert sd["u"].dtype == torch.float64 and sd["u"].shape == (6, 26)
     assert torch.equal(sd["u"][0], flat(net).double())  # row 0: the live params, exactly
-    assert not torch.equal(sd["u"][1:], sd["u"][1:].float().double())  # hidden rows use float64's extra bits
+    if exact:  # the hidden rows use float64's extra bits
+        assert not torch.equal(sd["u"][1:], sd["u"][1:].float().double())
     buf = io.BytesIO()
     torch.save(sd, buf)
     buf.seek(0)
@@ -231,7 +256,7 @@ def test_state_dict_round_trip_is_bitwise_and_restores_the_live_params():
     assert not torch.equal(sd["u"], c.rows())
 
     net2 = nn.Sequential(nn.Linear(3, 4), nn.ReLU(), nn.Linear(4, 2))
-    c2 = Consolidation(list(net2.parameters()), num_variables=6)
+    c2 = Consolidation(list(net2.parameters()), num_variables=6, exact=exact)
     assert not torch.equal(flat(net2), flat(net))
     c2.load_state_dict(torch.load(buf, weights_only=True))
     assert torch.equal(c2.rows(), sd["u"])  # bitwise, hidden rows included
@@ -288,26 +313,6 @@ def test_shapes(K):
     u = c.rows()
     u[1:] = 5.0  # rows() is a copy
     assert torch.equal(c.hidden, c.rows()[1:]) and not torch.equal(c.hidden, u[1:])
-
-
-def test_step_blocks_give_the_same_numbers_as_one_block(monkeypatch):
-    # on a CPU the step goes through the columns in blocks of CPU_BLOCK; the last block may be shorter
-    torch.manual_seed(0)
-    w = torch.randn(3 * 1000 + 5) * 0.05
-    a, b = w.clone(), w.clone()
-    cb = Consolidation([b], num_variables=4)
-    assert len(cb._blocks) == 1 and consolidation.CPU_BLOCK > w.numel()
-    monkeypatch.setattr(consolidation, "CPU_BLOCK", 1000)
-    ca = Consolidation([a], num_variables=4)
-    assert [blk.shape[1] for blk, _ in ca._blocks] == [1000, 1000, 1000, 5]
-    for c in (ca, cb):
-        c.hidden[:] = torch.linspace(-0.1, 0.1, w.numel(), dtype=torch.float64)
-    for _ in range(3):
-        for p, c in ((a, ca), (b, cb)):
-            p.add_(1e-3)
-            c.step()
-    assert torch.equal(ca.rows(), cb.rows())
-    assert not torch.equal(ca.hidden, torch.linspace(-0.1, 0.1, w.numel(), dtype=torch.float64))  # it moved
 
 
 @pytest.mark.parametrize("kwargs", [dict(num_variables=1), dict(num_variables=0), dict(num_variables=2.5),
