@@ -110,7 +110,8 @@ class Consolidation:
         """(K-1,) float64 L2 distances of u_2..u_K to u_1 (logged as consolidation/u{k}_distance)."""
         u1 = self._u[0]
         u1.copy_(self.live)  # row 0 is scratch between steps
-        return torch.stack([torch.linalg.vector_norm(h - u1) for h in self.hidden])  # a row at a time, no (K, N)
+        # a row at a time, no (K, N) temporary
+        return torch.stack([torch.linalg.vector_norm(h - u1, dtype=torch.float64) for h in self.hidden])
 
     def state_dict(self):
         """{"u": rows(), the (K, N) float64 chain with row 0 = the live params exactly, and the four settings}."""

@@ -136,7 +136,7 @@ def test_exact_false_is_the_all_fp32_chain():
     w0 = torch.rand(64, generator=gen) * 0.2 - 0.1
     p = w0.clone()
     c = Consolidation([p], num_variables=K, exact=False)
-    assert c.hidden.dtype == torch.float32 and c.rows().dtype == torch.float64
+    assert c.hidden.dtype == torch.float32 and c.rows().dtype == c.distances().dtype == torch.float64
     U = w0.expand(K, -1).clone()  # the old all-fp32 block, row 0 = u_1
     diag, lower, upper = (torch.diagonal(c.L, d).float()[:, None] for d in (0, -1, 1))
     for _ in range(100):
