@@ -494,9 +494,10 @@ def flags(**changes):
 
 
 TINY = flags()  # 175 updates: losses are logged every 100
-# episodes of at most 50 steps, so that checkpoints (at the first episode end after every 100 steps) come often
-RESUMABLE = flags(total_timesteps=600, steps_per_task=300, max_episode_steps=50, checkpoint_frequency=100) + [
-    "--save-model"]
+# episodes of at most 50 steps, so that checkpoints (at the first episode end after every 100 steps) come often;
+# an evaluation every 100 steps, so that even the first checkpoint comes after one
+RESUMABLE = flags(total_timesteps=600, steps_per_task=300, max_episode_steps=50, checkpoint_frequency=100,
+                  eval_frequency=100, eval_steps=120) + ["--save-model"]
 SUMMARY_KEYS = {"status", "error", "final_eval_return", "auc", "sps", "wall_time_s", "global_step", "n_updates",
                 "device", "losses", "physics_errors", "args", "eval_steps", "eval_returns", "eval_lengths",
                 "eval_episodes", "eval_tasks", "steps_to_threshold", "steps_to_threshold_length"}
