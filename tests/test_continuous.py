@@ -460,9 +460,21 @@ LONG = [*TINY, "--total-timesteps", "4000", "--checkpoint-frequency", "1000", "-
 def wait_for(path, process, timeout=120):
     deadline = time.time() + timeout
     while not path.exists():
-        assert process.poll() is None, "the run ended before writing a checkpoint"
+        assert process.poll() is None, f"the run ended before {path} appeared"
         assert time.time() < deadline
         time.sleep(0.02)
+
+
+def start_and_wait_for_checkpoint(script, runs_dir):
+    """Start a LONG run; return (process, run folder) once its first checkpoint is on disk."""
+    process = start_script(script, LONG, runs_dir)
+    deadline = time.time() + 120
+    while not run_dirs(runs_dir):
+        assert process.poll() is None and time.time() < deadline, "the run ended before making its folder"
+        time.sleep(0.02)
+    (run_dir,) = run_dirs(runs_dir)
+    wait_for(run_dir / "checkpoint.pt", process)
+    return process, run_dir
 
 
 @pytest.fixture(scope="module")
@@ -492,14 +504,11 @@ def assert_same_run(resumed, reference):
 def test_killed_run_resumes_to_the_same_numbers(uninterrupted, tmp_path):
     """td3_sc.py killed (SIGKILL) after a checkpoint, resumed: the same eval returns, losses, chain distances and
     TensorBoard curves as the run that was never interrupted."""
-    process = start_script("td3_sc", LONG, tmp_path)
-    wait_for(tmp_path, process)
-    (run_dir,) = run_dirs(tmp_path)
-    wait_for(run_dir / "checkpoint.pt", process)
+    process, run_dir = start_and_wait_for_checkpoint("td3_sc", tmp_path / "runs")
     process.kill()
     process.wait()
     assert summary_status(run_dir) is None  # no summary: killed, not stopped
-    proc, _ = run_script("td3_sc", ["--resume", run_dir], tmp_path)
+    proc, _ = run_script("td3_sc", ["--resume", run_dir], tmp_path / "runs")
     assert proc.returncode == 0, proc.stderr[-3000:]
     assert_same_run(run_dir, uninterrupted["td3_sc"])
     assert any(k.startswith("consolidation/") for k in summary(run_dir)["losses"])
@@ -511,10 +520,7 @@ def summary_status(run_dir):
 
 @pytest.mark.slow
 def test_ctrl_c_checkpoints_says_how_to_resume_and_resumes(uninterrupted, tmp_path):
-    process = start_script("sf", LONG, tmp_path)
-    wait_for(tmp_path, process)
-    (run_dir,) = run_dirs(tmp_path)
-    time.sleep(3)
+    process, run_dir = start_and_wait_for_checkpoint("sf", tmp_path / "runs")  # then stop it mid-run
     process.send_signal(signal.SIGINT)
     output, _ = process.communicate(timeout=120)
     assert process.returncode == 130, output[-3000:]
@@ -524,10 +530,10 @@ def test_ctrl_c_checkpoints_says_how_to_resume_and_resumes(uninterrupted, tmp_pa
     s = summary(run_dir)
     assert s["status"] == "interrupted" and s["global_step"] % 1000 == 0 and s["global_step"] < 4000
     assert (run_dir / "checkpoint.pt").exists()
-    proc, _ = run_script("sf", ["--resume", run_dir], tmp_path)
+    proc, _ = run_script("sf", ["--resume", run_dir], tmp_path / "runs")
     assert proc.returncode == 0, proc.stderr[-3000:]
     assert_same_run(run_dir, uninterrupted["sf"])
-    proc, _ = run_script("sf", ["--resume", run_dir], tmp_path)  # finished: nothing to resume
+    proc, _ = run_script("sf", ["--resume", run_dir], tmp_path / "runs")  # finished: nothing to resume
     assert proc.returncode == 2 and "already finished" in proc.stderr
 
 
@@ -536,11 +542,7 @@ def test_sc_checkpoint_holds_the_chain_of_exactly_the_right_params(uninterrupted
     """SF+SC consolidates the feature-task net and both SF heads (not the actor, not w); TD3+SC both critics:
     row 0 of the checkpointed chain is exactly those live parameters."""
     for script, side in (("sf_sc", ["sf"]), ("td3_sc", ["qf1", "qf2"])):
-        process = start_script(script, LONG, tmp_path / script)
-        wait_for(tmp_path / script, process)
-        (run_dir,) = run_dirs(tmp_path / script)
-        wait_for(run_dir / "checkpoint.pt", process)
-        time.sleep(0.5)  # the atomic rename is complete once the file exists
+        process, run_dir = start_and_wait_for_checkpoint(script, tmp_path / script)
         checkpoint = torch.load(run_dir / "checkpoint.pt", weights_only=False)
         process.kill()
         process.wait()
@@ -563,7 +565,7 @@ def test_sc_checkpoint_holds_the_chain_of_exactly_the_right_params(uninterrupted
     ("td3_sc", ["--num-consolidation-variables", "1"], "error: --num-consolidation-variables must be >= 2, got 1"),
     ("sf", ["--w-train-frequency", "3"], "error: --w-train-frequency (3) must be a multiple of --train-frequency"),
     ("td3", ["--resume", "no/such/run"], "error: --resume no/such/run: no checkpoint.pt in that folder"),
-    ("td3", ["--drift", "sideways"], "periodic, nonperiodic, ou, none"),  # tyro lists the choices
+    ("td3", ["--drift", "sideways"], "invalid choice 'sideways' for argument '--drift'"),  # tyro: the choices
 ])
 def test_bad_input_one_line_exit_2_no_run_folder(script, args, message, tmp_path):
     proc, dirs = run_script(script, ["--env-id", "cheetah", *args], tmp_path / "runs", timeout=120)
