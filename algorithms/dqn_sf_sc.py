@@ -496,7 +496,8 @@ if __name__ == "__main__":
     checkpoint = None
     if args.resume is not None:  # continue that run with its own arguments
         run_dir = Path(args.resume)
-        if (run_dir / "summary.json").is_file() and json.loads((run_dir / "summary.json").read_text())["status"] == "ok":
+        finished = run_dir / "summary.json"
+        if finished.is_file() and json.loads(finished.read_text())["status"] == "ok":
             fail(f"--resume {args.resume}: that run has already finished")
         if not (run_dir / "checkpoint.pt").is_file():
             fail(f"--resume {args.resume}: no checkpoint.pt in that folder")
@@ -508,8 +509,11 @@ if __name__ == "__main__":
         validate(args)
     except ValueError as e:
         fail(e)
-    run_name = checkpoint["run_name"] if checkpoint else f"{args.env_id}__{args.exp_name}__{args.seed}__{int(time.time())}"
-    run_dir = Path(args.resume) if checkpoint else Path(args.runs_dir) / run_name
+    if checkpoint:
+        run_name, run_dir = checkpoint["run_name"], Path(args.resume)
+    else:
+        run_name = f"{args.env_id}__{args.exp_name}__{args.seed}__{int(time.time())}"
+        run_dir = Path(args.runs_dir) / run_name
     if args.track:
         import wandb
 
@@ -553,8 +557,8 @@ if __name__ == "__main__":
         sf_network = SFNetwork(obs_shape, n_actions, args.feature_dim, args.hidden_dim).to(device)
         target_network = copy.deepcopy(sf_network)
         optimizer = torch.optim.Adam(sf_network.parameters(), lr=args.learning_rate)
-        consolidation = Consolidation(list(sf_network.parameters()), args.num_consolidation_variables, args.g12, args.c1,
-                                      args.consolidation_lr)  # after the deepcopy and .to(device); not w
+        consolidation = Consolidation(list(sf_network.parameters()), args.num_consolidation_variables, args.g12,
+                                      args.c1, args.consolidation_lr)  # after the deepcopy and .to(device); not w
         w = torch.rand(args.feature_dim, device=device)  # the authors' init: uniform [0, 1)^d, unit norm
         w = nn.Parameter(w / w.norm())
         w_optimizer = torch.optim.Adam([w], lr=args.w_learning_rate)
@@ -567,8 +571,9 @@ if __name__ == "__main__":
         sizes = [f"obs {args.obs_size}x{args.obs_size}", f"feature {args.feature_dim}, hidden {args.hidden_dim}",
                  f"batch {args.batch_size}"]
         sizes.append(f"K {args.num_consolidation_variables}")
-        print(f"{args.exp_name}: {args.env_id}, drift {args.drift} ({args.severity}), seed {args.seed}, device {device}, "
-              f"{', '.join(sizes)}, {args.total_timesteps} steps; run folder {run_dir}", file=sys.stderr, flush=True)
+        print(f"{args.exp_name}: {args.env_id}, drift {args.drift} ({args.severity}), seed {args.seed}, "
+              f"device {device}, {', '.join(sizes)}, {args.total_timesteps} steps; run folder {run_dir}",
+              file=sys.stderr, flush=True)
         if device.type == "cpu" and args.obs_size * args.batch_size >= 84 * 32:  # the paper's sizes
             x, tic = torch.zeros((args.batch_size, *obs_shape), dtype=torch.uint8), time.time()
             for _ in range(3):
@@ -668,8 +673,8 @@ if __name__ == "__main__":
             if global_step % args.eval_frequency == 0 or global_step == args.total_timesteps:
                 eval_start = time.time()
                 task = args.tasks[segment_of(global_step, args.steps_per_task, len(args.tasks))]
-                mean_return, mean_length, completed = evaluate(
-                    lambda x: sf_network(x, w), eval_env, env, task, args.eval_steps, args.eval_epsilon, eval_rng, device)
+                mean_return, mean_length, completed = evaluate(lambda x: sf_network(x, w), eval_env, env, task,
+                                                               args.eval_steps, args.eval_epsilon, eval_rng, device)
                 for key, value in zip(history, (global_step, mean_return, mean_length, completed, task)):
                     history[key].append(value)
                 writer.add_scalar("eval/episodic_return", mean_return, global_step)
@@ -681,7 +686,8 @@ if __name__ == "__main__":
             if checkpoint_due:  # the end of a step at which an episode ended: a resumed run continues from here
                 writer.flush()  # what was logged up to here is kept; a resumed run purges only later steps
                 save_checkpoint(run_dir / "checkpoint.pt", dict(
-                    args=dataclasses.asdict(args), run_name=run_name, **{k: v.state_dict() for k, v in stateful.items()},
+                    args=dataclasses.asdict(args), run_name=run_name,
+                    **{name: obj.state_dict() for name, obj in stateful.items()},
                     env=env_state, eval_env=eval_env.unwrapped.state_dict(), w=w.detach().clone(),
                     rng=dict(python=random.getstate(), numpy=np.random.get_state(), torch=torch.get_rng_state(),
                              cuda=torch.cuda.get_rng_state_all() if device.type == "cuda" else None,

@@ -346,7 +346,8 @@ if __name__ == "__main__":
     checkpoint = None
     if args.resume is not None:  # continue that run with its own arguments
         run_dir = Path(args.resume)
-        if (run_dir / "summary.json").is_file() and json.loads((run_dir / "summary.json").read_text())["status"] == "ok":
+        finished = run_dir / "summary.json"
+        if finished.is_file() and json.loads(finished.read_text())["status"] == "ok":
             fail(f"--resume {args.resume}: that run has already finished")
         if not (run_dir / "checkpoint.pt").is_file():
             fail(f"--resume {args.resume}: no checkpoint.pt in that folder")
@@ -358,8 +359,11 @@ if __name__ == "__main__":
         validate(args)
     except ValueError as e:
         fail(e)
-    run_name = checkpoint["run_name"] if checkpoint else f"{args.env_id}__{args.exp_name}__{args.seed}__{int(time.time())}"
-    run_dir = Path(args.resume) if checkpoint else Path(args.runs_dir) / run_name
+    if checkpoint:
+        run_name, run_dir = checkpoint["run_name"], Path(args.resume)
+    else:
+        run_name = f"{args.env_id}__{args.exp_name}__{args.seed}__{int(time.time())}"
+        run_dir = Path(args.runs_dir) / run_name
     if args.track:
         import wandb
 
@@ -417,17 +421,21 @@ if __name__ == "__main__":
             with torch.no_grad():
                 return actor(torch.as_tensor(obs, device=device)[None]).cpu().numpy()[0]
 
-        print(f"{args.exp_name}: {args.env_id}, drift {args.drift} ({args.severity}), seed {args.seed}, device {device}, "
-              f"hidden {args.hidden_dim}, batch {args.batch_size}, {args.total_timesteps} steps; run folder {run_dir}",
+        sizes = [f"hidden {args.hidden_dim}", f"batch {args.batch_size}"]
+        sizes.append(f"K {args.num_consolidation_variables}")
+        print(f"{args.exp_name}: {args.env_id}, drift {args.drift} ({args.severity}), seed {args.seed}, "
+              f"device {device}, {', '.join(sizes)}, {args.total_timesteps} steps; run folder {run_dir}",
               file=sys.stderr, flush=True)
         if device.type == "cpu" and max(args.hidden_dim, args.batch_size) >= 1024:  # the paper's sizes
             x, a, tic = torch.ones(args.batch_size, obs_dim), torch.ones(args.batch_size, act_dim), time.time()
             for _ in range(3):
                 qf1(x, a).sum().backward()
             qf1.zero_grad()  # ~4 such passes an update: two critics, the targets, half an actor step
-            estimate = (time.time() - tic) / 3 * 4 * (args.total_timesteps - args.learning_starts) / args.train_frequency
+            updates = (args.total_timesteps - args.learning_starts) / args.train_frequency
+            estimate = (time.time() - tic) / 3 * 4 * updates
             print(f"warning: paper-scale networks on the CPU: roughly {hms(estimate)} for {args.total_timesteps} "
-                  f"steps; for a CPU run try --hidden-dim 256 --batch-size 256 --total-timesteps 50000", file=sys.stderr)
+                  f"steps; for a CPU run try --hidden-dim 256 --batch-size 256 --total-timesteps 50000",
+                  file=sys.stderr)
 
         if checkpoint:  # everything as it was at the end of the checkpoint's step; the env resets from there
             for name, obj in stateful.items():
@@ -436,7 +444,8 @@ if __name__ == "__main__":
             eval_env.unwrapped.load_state_dict(checkpoint["eval_env"])
             (start_step, n_updates, actor_loss, last_return, eval_steps, eval_returns, losses, eval_time,
              elapsed) = (checkpoint["loop"][k] for k in ("global_step", "n_updates", "actor_loss", "last_return",
-                                                         "eval_steps", "eval_returns", "losses", "eval_time", "elapsed"))
+                                                         "eval_steps", "eval_returns", "losses", "eval_time",
+                                                         "elapsed"))
             start_time, rng = time.time() - elapsed, checkpoint["rng"]
             random.setstate(rng["python"])
             np.random.set_state(rng["numpy"])
@@ -483,7 +492,8 @@ if __name__ == "__main__":
                 data = {k: torch.as_tensor(v, device=device) for k, v in rb.sample(args.batch_size).items()}
                 n_updates += 1
                 next_q_value = td_target(data, target_actor, qf1_target, qf2_target, args.policy_noise, args.noise_clip)
-                qf1_a_values, qf1_loss, qf2_loss = update_critics(data, next_q_value, qf1, qf2, q_optimizer, consolidation)
+                qf1_a_values, qf1_loss, qf2_loss = update_critics(data, next_q_value, qf1, qf2, q_optimizer,
+                                                                  consolidation)
 
                 if n_updates % args.policy_frequency == 0:
                     actor_loss = update_actor(data, actor, qf1, actor_optimizer)
@@ -496,7 +506,8 @@ if __name__ == "__main__":
                               "losses/qf2_loss": qf2_loss, "losses/qf_loss": (qf1_loss + qf2_loss) / 2.0}
                     if actor_loss is not None:
                         logged["losses/actor_loss"] = actor_loss
-                    logged.update({f"consolidation/u{k}_distance": d for k, d in enumerate(consolidation.distances(), 2)})
+                    logged.update({f"consolidation/u{k}_distance": d
+                                   for k, d in enumerate(consolidation.distances(), 2)})
                     for tag, value in logged.items():
                         if not torch.isfinite(value):
                             raise RuntimeError(f"non-finite {tag} at step {global_step}: {value.item()}")
@@ -517,7 +528,8 @@ if __name__ == "__main__":
             if checkpoint_due:  # the end of a step at which an episode ended: a resumed run continues from here
                 writer.flush()  # what was logged up to here is kept; a resumed run purges only later steps
                 save_checkpoint(run_dir / "checkpoint.pt", dict(
-                    args=dataclasses.asdict(args), run_name=run_name, **{k: v.state_dict() for k, v in stateful.items()},
+                    args=dataclasses.asdict(args), run_name=run_name,
+                    **{name: obj.state_dict() for name, obj in stateful.items()},
                     env=env_state, eval_env=eval_env.unwrapped.state_dict(),
                     rng=dict(python=random.getstate(), numpy=np.random.get_state(), torch=torch.get_rng_state(),
                              cuda=torch.cuda.get_rng_state_all() if device.type == "cuda" else None),
