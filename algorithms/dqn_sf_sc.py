@@ -578,9 +578,9 @@ if __name__ == "__main__":
             x, tic = torch.zeros((args.batch_size, *obs_shape), dtype=torch.uint8), time.time()
             for _ in range(3):
                 sf_network(x, w.detach()).sum().backward()
-            sf_network.zero_grad()  # ~2 such passes an update (the online and the target network) plus acting
+            sf_network.zero_grad()  # ~3.5 such timed passes an update (measured: 84x84, 2-core CPU)
             updates = (args.total_timesteps - args.learning_starts) / args.train_frequency
-            estimate = (time.time() - tic) / 3 * 2 * updates + 2e-3 * args.total_timesteps  # ~2 ms an env step
+            estimate = (time.time() - tic) / 3 * 3.5 * updates + 2e-3 * args.total_timesteps  # ~2 ms an env step
             print(f"warning: paper-scale networks on the CPU: roughly {hms(estimate)} for {args.total_timesteps} "
                   f"steps; for a CPU run try --obs-size 16 --batch-size 8 (see the docstring)", file=sys.stderr)
 

@@ -58,7 +58,7 @@ class Args:
     """folder that receives `{run_name}/` (TensorBoard events, summary.json, checkpoint, saved model)"""
     progress: bool = True
     """print a progress line to stderr about every 10 seconds"""
-    checkpoint_frequency: int = 100_000
+    checkpoint_frequency: int = 50_000
     """env steps between checkpoints (written at the first episode end after each multiple; 0: none)"""
     resume: Optional[str] = None
     """a run folder to continue from its checkpoint.pt, with that run's saved arguments"""
@@ -407,9 +407,9 @@ if __name__ == "__main__":
             x, a, tic = torch.ones(args.batch_size, obs_dim), torch.ones(args.batch_size, act_dim), time.time()
             for _ in range(3):
                 qf1(x, a).sum().backward()
-            qf1.zero_grad()  # ~4 such passes an update: two critics, the targets, half an actor step
+            qf1.zero_grad()  # ~1.5 such timed passes an update (measured: humanoid, 2-core CPU)
             updates = (args.total_timesteps - args.learning_starts) / args.train_frequency
-            estimate = (time.time() - tic) / 3 * 4 * updates
+            estimate = (time.time() - tic) / 3 * 1.5 * updates
             print(f"warning: paper-scale networks on the CPU: roughly {hms(estimate)} for {args.total_timesteps} "
                   f"steps; for a CPU run try --hidden-dim 256 --batch-size 256 --total-timesteps 50000",
                   file=sys.stderr)
