@@ -1,0 +1,82 @@
+"""Training throughput of algorithm scripts side by side: SPS of each method against its base, in one run.
+
+Each script runs as a user runs it, one at a time, interleaved (base, method, base, method, ... per round) so that
+a change of machine load hits all of them; SPS is each run's summary.json `sps` (env steps per second of the
+training loop, evaluation excluded). Ratios are of medians over the rounds.
+
+Families (the config every run of a family shares):
+  bodies     cheetah, hidden 256, batch 256, learning from step 1000, one evaluation episode at the end
+  fourrooms  the paper network (84x84, batch 32, an update every 16 steps), epsilon fixed at 0.1 (most of a
+             paper run), learning from step 50, a one-step evaluation at the end
+
+    python benchmarks/script_sps.py --family bodies --pairs td3:td3_sc sf:sf_sc [--reps 2] [--steps 6000]
+    python benchmarks/script_sps.py --family fourrooms --pairs dqn_sf:dqn_sf_sc --steps 500
+    python benchmarks/script_sps.py --family bodies --pairs sf:sf_sc --extra "--num-consolidation-variables 3"
+"""
+import argparse
+import json
+import os
+import shlex
+import statistics
+import subprocess
+import sys
+import tempfile
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parent.parent
+
+
+def family_flags(family, steps, cuda):
+    device = ["--cuda" if cuda else "--no-cuda"]
+    common = ["--total-timesteps", str(steps), "--no-progress", "--seed", "1", "--checkpoint-frequency", "0", *device]
+    if family == "bodies":
+        return common + ["--env-id", "cheetah", "--drift", "periodic", "--hidden-dim", "256", "--batch-size", "256",
+                         "--learning-starts", "1000", "--buffer-size", str(steps), "--eval-frequency", str(steps),
+                         "--eval-episodes", "1"]
+    return common + ["--steps-per-task", str(steps), "--learning-starts", "50", "--start-e", "0.1", "--end-e", "0.1",
+                     "--eval-frequency", str(steps), "--eval-steps", "1"]
+
+
+def sps(script, flags, workdir):
+    """Run algorithms/<script>.py once with `flags`; its summary's training SPS."""
+    env = {key: value for key, value in os.environ.items() if key != "PYTHONPATH"}
+    with tempfile.TemporaryDirectory(dir=workdir) as runs:
+        subprocess.run([sys.executable, str(ROOT / "algorithms" / f"{script}.py"), *flags, "--runs-dir", runs],
+                       check=True, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+        (summary,) = Path(runs).glob("*/summary.json")
+        return json.loads(summary.read_text())["sps"]
+
+
+def main():
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--family", choices=("bodies", "fourrooms"), required=True)
+    parser.add_argument("--pairs", nargs="+", required=True, help="base:method pairs of script names")
+    parser.add_argument("--reps", type=int, default=2, help="interleaved rounds")
+    parser.add_argument("--steps", type=int, default=None, help="env steps a run (bodies 6000, fourrooms 500)")
+    parser.add_argument("--extra", default="", help="more flags for the method scripts, one quoted string")
+    parser.add_argument("--cuda", action="store_true")
+    cli = parser.parse_args()
+    pairs = [tuple(pair.split(":")) for pair in cli.pairs]
+    if any(len(pair) != 2 for pair in pairs):
+        parser.error("--pairs takes base:method, e.g. td3:td3_sc")
+    steps = cli.steps or (6000 if cli.family == "bodies" else 500)
+    flags = family_flags(cli.family, steps, cli.cuda)
+    scripts = list(dict.fromkeys(script for pair in pairs for script in pair))
+    bases = {base for base, _ in pairs}
+    results = {script: [] for script in scripts}
+    with tempfile.TemporaryDirectory() as workdir:
+        for rep in range(cli.reps):
+            for script in scripts:
+                extra = [] if script in bases else shlex.split(cli.extra)
+                results[script].append(sps(script, flags + extra, workdir))
+                print(f"round {rep + 1}/{cli.reps} {script:16s} {results[script][-1]:8.1f} SPS", flush=True)
+    median = {script: statistics.median(values) for script, values in results.items()}
+    print(f"\n{cli.family}, {steps} env steps a run, {cli.reps} interleaved rounds, "
+          f"{'cuda' if cli.cuda else 'cpu'}, OMP_NUM_THREADS={os.environ.get('OMP_NUM_THREADS', 'unset')}")
+    for base, method in pairs:
+        print(f"  {method:16s} / {base:12s} = {median[method] / median[base]:.3f}   "
+              f"({median[method]:.1f} / {median[base]:.1f} SPS)")
+
+
+if __name__ == "__main__":
+    main()
