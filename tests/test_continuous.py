@@ -613,3 +613,14 @@ def test_script_runs_when_copied_next_to_the_shared_modules(tmp_path):
     proc, (run_dir,) = run_script("sf_sc", args, tmp_path / "runs", cwd=tmp_path)
     assert proc.returncode == 0, proc.stderr[-3000:]
     assert summary(run_dir)["status"] == "ok"
+
+
+@pytest.mark.slow
+def test_paper_sizes_on_a_cpu_warn_with_a_rough_duration(tmp_path):
+    args = ["--env-id", "humanoid", "--total-timesteps", "60", "--learning-starts", "50", "--eval-frequency", "60",
+            "--eval-episodes", "1", "--no-progress"]  # hidden 1024, batch 1024: the paper's sizes
+    proc, _ = run_script("sf_sc", args, tmp_path)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    (warning,) = [line for line in proc.stderr.splitlines() if line.startswith("warning:")]
+    assert warning.startswith("warning: paper-scale networks on the CPU: roughly 0:00:")
+    assert "hidden 1024, batch 1024, K 9" in proc.stderr.splitlines()[0]
