@@ -12,11 +12,15 @@ import pytest
 
 ALGORITHMS = Path(__file__).resolve().parent.parent / "algorithms"
 MAX_CHANGED_LINES = 40
-EDITABLE = {  # (base, sibling): the base lines (by a piece of their text) that the sibling may edit
+EDITABLE = {  # (base, sibling): the base lines (by a piece of their text) that the sibling may edit [, its line limit]
     ("td3.py", "td3_sc.py"): ("def update_critics(", "= update_critics("),
     ("sf.py", "sf_sc.py"): ("def update_sf(", "= update_sf("),
     ("dqn.py", "dqn_sc.py"): ("def update_q(", "= update_q("),
     ("dqn_sf.py", "dqn_sf_sc.py"): ("def update_sf(", "= update_sf("),
+    ("td3.py", "td3_ewc.py"): ("def update_critics(", "= update_critics(", 64),  # the EWC class: ~30 lines
+    ("sf.py", "sf_ewc.py"): ("def update_sf(", "= update_sf(", 64),
+    ("dqn.py", "dqn_ewc.py"): ("def update_q(", "= update_q(", 64),
+    ("dqn_sf.py", "dqn_sf_ewc.py"): ("def update_sf(", "= update_sf(", 64),
 }
 
 
@@ -42,12 +46,14 @@ def diff(a, b, start_a=0, start_b=0):
 @pytest.mark.parametrize("base, method", EDITABLE)
 def test_sc_script_is_its_base_plus_the_method(base, method):
     removed, added = diff(base, method)
-    assert len(removed) + len(added) <= MAX_CHANGED_LINES, f"diff {base} {method}: {len(removed) + len(added)} lines"
+    allowed = [piece for piece in EDITABLE[base, method] if isinstance(piece, str)]
+    limit = next((n for n in EDITABLE[base, method] if isinstance(n, int)), MAX_CHANGED_LINES)
+    assert len(removed) + len(added) <= limit, f"diff {base} {method}: {len(removed) + len(added)} lines"
     added_text = "\n".join(text for _, text in added)
-    assert "Consolidation(" in added_text and "consolidation.step()" in added_text  # the method is what it shows
+    marks = ("class EWC:", "penalty.backward()") if "_ewc" in method else ("Consolidation(", "consolidation.step()")
+    assert all(mark in added_text for mark in marks)  # the method is what it shows
 
     outside, _ = diff(base, method, docstring_end(base), docstring_end(method))
-    allowed = EDITABLE[base, method]
     edited = [(n, text) for n, text in outside if not any(piece in text for piece in allowed)]
     assert not edited, f"{method} edits base lines of {base} outside the docstring (add lines instead): {edited}"
     assert len(outside) <= len(allowed), outside
