@@ -22,7 +22,8 @@ rounded once into it.
 L is tridiagonal, so L U is three diagonals times shifted rows: four vectorised ops over the whole block, no
 loop over variables or parameters (a loop over cache-sized column blocks ran up to 2x faster on an idle CPU
 but up to 10x slower on an oversubscribed one). The step reads only the three diagonals of L, taken in
-__init__: a chain without backflow into u_1 would zero row 0 of L before they are taken.
+__init__: `backflow=False` zeroes row 0 of L before they are taken, a chain with forward flow and leak but no
+pull of u_2 on u_1 (for cross-attention recall, docs/xattn.md).
 
 Usage (the params must be on their final device and dtype first; the optimizer may be built before or after):
     net.to(device); cons = Consolidation(list(net.parameters()), num_variables=9)
@@ -44,7 +45,7 @@ class Consolidation:
     C, g       (K,) float64: capacities C_1..C_K and flows g_{1,2}..g_{K,K+1}
     """
 
-    def __init__(self, params, num_variables=9, g12=0.125, c1=2.0, lr=1.0, exact=True):
+    def __init__(self, params, num_variables=9, g12=0.125, c1=2.0, lr=1.0, exact=True, backflow=True):
         self.params = list(params)
         K = num_variables
         if not isinstance(K, int) or K < 2:
@@ -57,6 +58,7 @@ class Consolidation:
         if len({id(p) for p in self.params}) != len(self.params):
             raise ValueError("params must not repeat a tensor (each gets its own slice of the chain)")
         self.num_variables, self.g12, self.c1, self.lr, self.exact = K, g12, c1, lr, exact
+        self.backflow = backflow
         device = self.params[0].device
         chain_dtype = torch.float64 if exact else self.params[0].dtype  # of u_2..u_K and of the step
 
@@ -70,6 +72,8 @@ class Consolidation:
         L[idx[:-1], idx[1:]] = eta[:-1] * self.g[:-1]  # from u_{k+1}: eta_k g_{k,k+1}
         L[idx, idx] = -(eta * self.g)  # outflow to u_{k+1}; for k = K this is the leak (Eq. 14)
         L[idx[1:], idx[1:]] -= L[idx[1:], idx[:-1]]  # outflow to u_{k-1} (no such term for k = 1, Eq. 12)
+        if not backflow:  # u_1 moves only by its gradient steps; u_2..u_K as before (forward flow, leak)
+            L[0] = 0.0
         self.L = L.to(device)
         self.matrix = torch.eye(K, dtype=torch.float64, device=device) + self.L  # I + L, for readers and tests
         self._diag, self._lower, self._upper = (torch.diagonal(self.L, d).to(chain_dtype)[:, None]

@@ -55,6 +55,25 @@ def test_step_matches_hand_computed_euler_step_k3():
     assert p.dtype == torch.float32 and torch.equal(p, expected[0].float())  # u_1^{t+1} in the live param
 
 
+def test_no_backflow_leaves_u1_to_its_gradient_and_moves_u2_to_uK_as_before():
+    # The K = 3 example above with backflow=False: row 0 of L is zero, so Eq. 12 loses its pull of u_2 on u_1;
+    # u_2 (forward flow from u_1, backflow from u_3) and u_3 (leak) take the same values as with backflow.
+    p = torch.tensor([1.0, 0.0])
+    c = Consolidation([p], num_variables=3, backflow=False)
+    c.hidden[0] = torch.tensor([0.0, 2.0])  # u_2
+    c.hidden[1] = torch.tensor([4.0, -8.0])  # u_3
+    c.step()
+    # column 0, (1, 0, 4): u_1 stays 1 (not 0.9375); Eq. 13: 0.09375; Eq. 14: 3.953125
+    # column 1, (0, 2, -8): u_1 stays 0 (not 0.125); Eq. 13: 1.78125; Eq. 14: -7.890625
+    expected = torch.tensor([[1.0, 0.0], [0.09375, 1.78125], [3.953125, -7.890625]], dtype=torch.float64)
+    assert torch.equal(c.rows(), expected) and torch.equal(p, expected[0].float())
+    assert torch.equal(c.L[0], torch.zeros(3, dtype=torch.float64))
+    assert torch.equal(c.L[1:], Consolidation([torch.zeros(2)], num_variables=3).L[1:])  # rows 2..K unchanged
+    p.add_(0.5)  # a gradient step of u_1: the chain step keeps it bitwise, the slow rows follow it
+    c.step()
+    assert torch.equal(p, torch.tensor([1.5, 0.5])) and c.hidden[0, 0] > 0.09375
+
+
 def test_matrix_is_tridiagonal_with_paper_rates_and_lr_scaling():
     c = Consolidation([torch.zeros(2)], num_variables=3)
     assert torch.equal(c.C, torch.tensor([2.0, 4.0, 8.0], dtype=torch.float64))
