@@ -1,0 +1,378 @@
+"""Turn a runs folder into the paper's figures and tables (docs/experiments.md).
+
+    python experiments/plot.py runs/paper --out figures/paper
+
+Reads every finished run (summary.json with status "ok"; the sweep's sweep.json beside it names the cell) and,
+for the attention figure, the TensorBoard events. One experiment is one (env id, drift, severity); a method is a
+script, with its flag-set name when that is not the grid's default. For each experiment it writes
+    curves_{exp}.png      evaluation return over env steps: mean and 95 % bootstrap CI over seeds
+    auc_{exp}.png         area under the evaluation-return curve per method (mean, 95 % CI)
+    steps_{exp}.png       four rooms: env steps to a good policy in each task segment (mean, 95 % CI)
+    k_sweep_{exp}.png     AUC against K, the number of consolidation variables (SF = K 0)
+    attention_{exp}.png   cross-attention probability of each variable u_k over training (TB attention/u{k})
+    capacity_{exp}.png    AUC against the number of parameters (runs saved with --save-model)
+and per env id throughput_{env}.png (SPS per method); results.md holds one table per experiment, figures.json the
+numbers behind every figure.
+"""
+import argparse
+import json
+import sys
+from collections import defaultdict
+from pathlib import Path
+
+import numpy as np
+
+DEFAULT_SETS = ("default", "paper")
+SC_SCRIPTS = ("sf_sc", "dqn_sf_sc")  # the K sweep's SF+SC scripts; their base SF scripts count as K = 0
+SF_SCRIPTS = {"sf": "sf_sc", "dqn_sf": "dqn_sf_sc"}
+
+
+# Statistics ------------------------------------------------------------------------------------------------------
+def ci(values, confidence=0.95, n_resamples=10_000, seed=0):
+    """(mean, low, high): the mean over seeds and its percentile bootstrap confidence interval (scipy). Along
+    axis 0 for a 2-D array (seeds x points). One seed: the interval is the value itself."""
+    data = np.asarray(values, dtype=float)
+    mean = data.mean(axis=0)
+    if data.shape[0] < 2 or np.all(data == data[0]):
+        return mean, mean.copy(), mean.copy()
+    from scipy.stats import bootstrap
+
+    res = bootstrap((data,), np.mean, axis=0, vectorized=True, confidence_level=confidence, n_resamples=n_resamples,
+                    method="percentile", rng=np.random.default_rng(seed))
+    return mean, res.confidence_interval.low, res.confidence_interval.high
+
+
+def fmt_ci(values, digits=1):
+    if not len(values):
+        return "-"
+    mean, low, high = (float(v) for v in ci(values))
+    big = max(abs(mean), abs(low), abs(high))
+    if big >= 1e5:
+        return f"{mean:.3g} [{low:.3g}, {high:.3g}]"
+    return f"{mean:.{digits}f} [{low:.{digits}f}, {high:.{digits}f}]"
+
+
+# Runs ------------------------------------------------------------------------------------------------------------
+def load_runs(runs_dir):
+    """Every run folder under runs_dir (its stale/ copies left out): dicts with the cell's fields and summary."""
+    runs = []
+    for path in sorted(Path(runs_dir).rglob("summary.json")):
+        run_dir = path.parent
+        if "stale" in run_dir.relative_to(runs_dir).parts:
+            continue
+        summary = json.loads(path.read_text())
+        args = summary.get("args", {})
+        manifest_path = run_dir.parent / "sweep.json"
+        manifest = json.loads(manifest_path.read_text()) if manifest_path.exists() else {}
+        script = manifest.get("script", args.get("exp_name", run_dir.name.split("__")[1]))
+        flag_set = manifest.get("flag_set", "default")
+        runs.append(dict(dir=run_dir, summary=summary, args=args, script=script, flag_set=flag_set,
+                         method=script if flag_set in DEFAULT_SETS else f"{script} [{flag_set}]",
+                         env_id=args.get("env_id", "?"), drift=args.get("drift", "?"),
+                         severity=args.get("severity", "?"), seed=args.get("seed")))
+    return runs
+
+
+def experiments(runs):
+    """{(env_id, drift, severity): {method: [runs with status ok]}} in a stable order."""
+    groups = defaultdict(lambda: defaultdict(list))
+    for run in runs:
+        if run["summary"].get("status") == "ok":
+            groups[(run["env_id"], run["drift"], run["severity"])][run["method"]].append(run)
+    return {k: dict(sorted(v.items())) for k, v in sorted(groups.items())}
+
+
+def exp_name(key):
+    return "__".join(key)
+
+
+def curves(methods):
+    """{method: dict(x, mean, low, high, seeds)}: evaluation return on the steps all its seeds share."""
+    out = {}
+    for method, runs in methods.items():
+        n = min(len(r["summary"]["eval_steps"]) for r in runs)
+        if n == 0:
+            continue
+        x = runs[0]["summary"]["eval_steps"][:n]
+        y = np.array([r["summary"]["eval_returns"][:n] for r in runs], dtype=float)
+        mean, low, high = ci(y)
+        out[method] = dict(x=list(map(float, x)), mean=mean.tolist(), low=np.asarray(low).tolist(),
+                           high=np.asarray(high).tolist(), seeds=sorted(r["seed"] for r in runs))
+    return out
+
+
+def per_method(methods, value):
+    """{method: dict(mean, low, high, values, seeds)} of a scalar per run (runs where it is None left out)."""
+    out = {}
+    for method, runs in methods.items():
+        pairs = [(value(r), r["seed"]) for r in runs]
+        pairs = [(v, s) for v, s in pairs if v is not None]
+        if pairs:
+            values = [v for v, _ in pairs]
+            mean, low, high = (float(v) for v in ci(values))
+            out[method] = dict(mean=mean, low=low, high=high, values=values, seeds=sorted(s for _, s in pairs))
+    return out
+
+
+def segment_steps(run):
+    """Four rooms: env steps to a good policy in each task segment (summary steps_to_threshold_length, the
+    paper's figure: episode length only); a segment that never got there counts its whole length."""
+    steps = run["summary"].get("steps_to_threshold_length")
+    if steps is None:
+        return None
+    cap = run["args"].get("steps_per_task")
+    return [cap if s is None else s for s in steps]
+
+
+def steps_to_good(run):
+    steps = segment_steps(run)
+    return None if not steps else float(sum(steps))
+
+
+def consolidation_k(run):
+    if run["script"] in SC_SCRIPTS:
+        return run["args"].get("num_consolidation_variables")
+    return 0 if run["script"] in SF_SCRIPTS else None
+
+
+def param_count(run):
+    """The number of parameters in the run's saved model ({exp_name}.pt, --save-model), or None."""
+    path = run["dir"] / f"{run['args'].get('exp_name')}.pt"
+    if not path.exists():
+        return None
+    import torch
+
+    def count(obj):
+        if isinstance(obj, torch.Tensor):
+            return obj.numel()
+        if isinstance(obj, dict):
+            return sum(count(v) for v in obj.values())
+        if isinstance(obj, (list, tuple)):
+            return sum(count(v) for v in obj)
+        return 0
+
+    return count(torch.load(path, map_location="cpu", weights_only=True))
+
+
+def attention(methods):
+    """{method: {u_k: dict(x, mean, low, high, seeds)}} of the TensorBoard tags attention/u{k}."""
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    out = {}
+    for method, runs in methods.items():
+        series = defaultdict(list)
+        for run in runs:
+            events = EventAccumulator(str(run["dir"]), size_guidance={"scalars": 0})
+            events.Reload()
+            for tag in events.Tags()["scalars"]:
+                if tag.startswith("attention/u"):
+                    series[tag.split("/", 1)[1]].append(dict((e.step, e.value) for e in events.Scalars(tag)))
+        if not series:
+            continue
+        out[method] = {}
+        for var, per_seed in sorted(series.items(), key=lambda kv: int(kv[0][1:])):
+            steps = sorted(set.intersection(*(set(s) for s in per_seed)))
+            mean, low, high = ci(np.array([[s[t] for t in steps] for s in per_seed]))
+            out[method][var] = dict(x=steps, mean=mean.tolist(), low=np.asarray(low).tolist(),
+                                    high=np.asarray(high).tolist(), seeds=len(per_seed))
+    return out
+
+
+# Figures ---------------------------------------------------------------------------------------------------------
+def title(key):
+    env_id, drift, severity = key
+    return f"{env_id}, drift {drift}, {severity}"
+
+
+def plot_curves(ax, data, ylabel):
+    for i, (label, d) in enumerate(data.items()):
+        color = f"C{i % 10}"
+        ax.plot(d["x"], d["mean"], color=color, label=f"{label} ({len(d['seeds']) if isinstance(d['seeds'], list) else d['seeds']})")
+        ax.fill_between(d["x"], d["low"], d["high"], color=color, alpha=0.2, linewidth=0)
+    ax.set_xlabel("env steps")
+    ax.set_ylabel(ylabel)
+    ax.legend(fontsize=7)
+
+
+def plot_bars(ax, data, ylabel):
+    labels = list(data)
+    means = [data[m]["mean"] for m in labels]
+    err = [[data[m]["mean"] - data[m]["low"] for m in labels], [data[m]["high"] - data[m]["mean"] for m in labels]]
+    ax.bar(range(len(labels)), means, yerr=err, capsize=3, color=[f"C{i % 10}" for i in range(len(labels))])
+    for i, m in enumerate(labels):
+        ax.scatter([i] * len(data[m]["values"]), data[m]["values"], color="k", s=6, zorder=3)
+    ax.set_xticks(range(len(labels)), labels, rotation=30, ha="right", fontsize=7)
+    ax.set_ylabel(ylabel)
+
+
+def save(fig, path):
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    import matplotlib.pyplot as plt
+
+    plt.close(fig)
+
+
+def make_figures(runs, out):
+    """Write every figure and results.md into out; returns {figure file: the data behind it}."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    out.mkdir(parents=True, exist_ok=True)
+    figures = {}
+    exps = experiments(runs)
+    for key, methods in exps.items():
+        name = exp_name(key)
+        data = curves(methods)
+        fig, ax = plt.subplots(figsize=(6, 4))
+        plot_curves(ax, data, "evaluation return")
+        ax.set_title(title(key))
+        save(fig, out / f"curves_{name}.png")
+        figures[f"curves_{name}.png"] = data
+
+        data = per_method(methods, lambda r: r["summary"].get("auc"))
+        fig, ax = plt.subplots(figsize=(6, 4))
+        plot_bars(ax, data, "AUC of the evaluation return")
+        ax.set_title(title(key))
+        save(fig, out / f"auc_{name}.png")
+        figures[f"auc_{name}.png"] = data
+
+        if key[0] == "fourrooms":
+            data = {}
+            for method, rs in methods.items():
+                segs = [segment_steps(r) for r in rs]
+                segs = [s for s in segs if s]
+                if segs:
+                    n = min(map(len, segs))
+                    mean, low, high = ci(np.array([s[:n] for s in segs], dtype=float))
+                    data[method] = dict(mean=mean.tolist(), low=np.asarray(low).tolist(),
+                                        high=np.asarray(high).tolist(), seeds=len(segs))
+            if data:
+                fig, ax = plt.subplots(figsize=(7, 4))
+                width = 0.8 / len(data)
+                for i, (method, d) in enumerate(data.items()):
+                    xs = np.arange(len(d["mean"])) + i * width
+                    err = [np.subtract(d["mean"], d["low"]), np.subtract(d["high"], d["mean"])]
+                    ax.bar(xs, d["mean"], width, yerr=err, capsize=2, label=method, color=f"C{i % 10}")
+                n = max(len(d["mean"]) for d in data.values())
+                ax.set_xticks(np.arange(n) + 0.4 - width / 2, [f"segment {s + 1}" for s in range(n)])
+                ax.set_ylabel("env steps to a good policy")
+                ax.legend(fontsize=7)
+                ax.set_title(title(key))
+                save(fig, out / f"steps_{name}.png")
+                figures[f"steps_{name}.png"] = data
+
+        k_runs = defaultdict(list)
+        for rs in methods.values():
+            for r in rs:
+                k = consolidation_k(r)
+                if k is not None:
+                    k_runs[k].append(r)
+        if len([k for k in k_runs if k]) >= 1 and len(k_runs) >= 2:
+            data = {str(k): v for k, v in per_method({k: k_runs[k] for k in sorted(k_runs)},
+                                                     lambda r: r["summary"].get("auc")).items()}
+            fig, ax = plt.subplots(figsize=(5, 4))
+            ks = [int(k) for k in data]
+            ax.errorbar(ks, [d["mean"] for d in data.values()],
+                        yerr=[[d["mean"] - d["low"] for d in data.values()],
+                              [d["high"] - d["mean"] for d in data.values()]], marker="o", capsize=3)
+            ax.set_xticks(ks)
+            ax.set_xlabel("K, consolidation variables (0: SF)")
+            ax.set_ylabel("AUC of the evaluation return")
+            ax.set_title(title(key))
+            save(fig, out / f"k_sweep_{name}.png")
+            figures[f"k_sweep_{name}.png"] = data
+
+        data = attention(methods)
+        if data:
+            fig, axes = plt.subplots(1, len(data), figsize=(6 * len(data), 4), squeeze=False)
+            for ax, (method, d) in zip(axes[0], data.items()):
+                plot_curves(ax, {k: {**v, "seeds": v["seeds"]} for k, v in d.items()}, "attention probability")
+                ax.set_title(f"{method}: {title(key)}")
+            save(fig, out / f"attention_{name}.png")
+            figures[f"attention_{name}.png"] = data
+
+        data = {}
+        for method, rs in methods.items():
+            counts = {param_count(r) for r in rs}
+            if len(counts) == 1 and None not in counts:
+                data[method] = dict(params=counts.pop(), **per_method({method: rs},
+                                                                      lambda r: r["summary"].get("auc"))[method])
+        if data:
+            fig, ax = plt.subplots(figsize=(6, 4))
+            for i, (method, d) in enumerate(data.items()):
+                ax.errorbar([d["params"]], [d["mean"]], yerr=[[d["mean"] - d["low"]], [d["high"] - d["mean"]]],
+                            marker="*" if "sf_sc" in method else "o", markersize=10 if "sf_sc" in method else 6,
+                            capsize=3, color=f"C{i % 10}", label=method, linestyle="none")
+            ax.set_xscale("log")
+            ax.set_xlabel("parameters")
+            ax.set_ylabel("AUC of the evaluation return")
+            ax.legend(fontsize=7)
+            ax.set_title(title(key))
+            save(fig, out / f"capacity_{name}.png")
+            figures[f"capacity_{name}.png"] = data
+
+    by_env = defaultdict(lambda: defaultdict(list))
+    for (env_id, _, _), methods in exps.items():
+        for method, rs in methods.items():
+            by_env[env_id][method] += rs
+    for env_id, methods in sorted(by_env.items()):
+        data = per_method(dict(sorted(methods.items())), lambda r: r["summary"].get("sps"))
+        fig, ax = plt.subplots(figsize=(6, 4))
+        plot_bars(ax, data, "training steps per second")
+        ax.set_title(f"{env_id}: throughput (all drifts and severities)")
+        save(fig, out / f"throughput_{env_id}.png")
+        figures[f"throughput_{env_id}.png"] = data
+
+    (out / "results.md").write_text(tables(exps, runs))
+    (out / "figures.json").write_text(json.dumps(figures, indent=1, default=float))
+    return figures
+
+
+def tables(exps, runs):
+    """One markdown table per experiment: method, seeds, final return, AUC, steps to a good policy, SPS."""
+    lines = ["# Results", "", "Each value: mean over seeds [95 % percentile bootstrap CI]. Steps to a good policy "
+             "(four rooms): the sum over task segments of the env steps to the first evaluation with mean episode "
+             "length below the threshold (a segment that never got there counts its whole length).", ""]
+    unfinished = [r for r in runs if r["summary"].get("status") != "ok"]
+    if unfinished:
+        lines += [f"Left out, not finished: {len(unfinished)} runs ("
+                  + ", ".join(sorted(f"{r['dir'].name}: {r['summary'].get('status')}" for r in unfinished)) + ").",
+                  ""]
+    for key, methods in exps.items():
+        lines += [f"## {title(key)}", "", "| method | seeds | final return | AUC | steps to a good policy | SPS |",
+                  "| --- | --- | --- | --- | --- | --- |"]
+        for method, rs in methods.items():
+            def col(f, digits=1):
+                return fmt_ci([v for v in map(f, rs) if v is not None], digits)
+
+            lines.append(f"| {method} | {len(rs)} | {col(lambda r: r['summary'].get('final_eval_return'))} | "
+                         f"{col(lambda r: r['summary'].get('auc'))} | {col(steps_to_good, 0)} | "
+                         f"{col(lambda r: r['summary'].get('sps'))} |")
+        lines.append("")
+    return "\n".join(lines)
+
+
+def main(argv=None):
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("runs_dir", help="a runs folder (a sweep's --runs-dir, or any folder of run folders)")
+    p.add_argument("--out", help="where the PNGs and results.md go (default: RUNS_DIR/figures)")
+    args = p.parse_args(argv)
+    runs_dir = Path(args.runs_dir)
+    if not runs_dir.is_dir():
+        print(f"error: no such folder: {runs_dir}", file=sys.stderr)
+        return 2
+    runs = load_runs(runs_dir)
+    if not any(r["summary"].get("status") == "ok" for r in runs):
+        print(f"error: no finished run (summary.json with status ok) under {runs_dir}", file=sys.stderr)
+        return 2
+    out = Path(args.out) if args.out else runs_dir / "figures"
+    figures = make_figures(runs, out)
+    print(f"{len(figures)} figures and results.md in {out}", file=sys.stderr)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

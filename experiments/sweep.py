@@ -1,0 +1,473 @@
+"""Run a grid of experiments: scripts x env ids x drifts x severities x seeds x flag sets, on this machine or on a
+Slurm cluster (docs/experiments.md).
+
+    python experiments/sweep.py experiments/paper/fig4_bodies.toml --dry-run
+    python experiments/sweep.py experiments/paper/fig4_bodies.toml --runs-dir runs/paper --workers 2
+    python experiments/sweep.py experiments/paper/fig4_bodies.toml --runs-dir runs/paper --backend slurm \\
+        --partition gpu --time 2880 --gpus 1 --cpus-per-task 8 --array-parallelism 64
+    python experiments/sweep.py --scripts td3 sf_sc --env-ids cheetah --drifts none periodic --seeds 1 2 \\
+        --flags "tiny=--total-timesteps 5000 --hidden-dim 64 --batch-size 64" --runs-dir runs/demo
+
+Every run of the grid gets a deterministic cell name, `{script}__{env_id}__{drift}__{severity}__{flag set}__s{seed}`,
+and its own folder `{runs_dir}/{cell}/`, which the script receives as `--runs-dir` (with `--exp-name` the cell name
+minus env and seed); the script writes its usual run folder inside it. A rerun of the sweep finds each cell:
+a run whose summary.json says "ok" is skipped, one with a checkpoint.pt is resumed (`--resume`), any other is
+moved into `{cell}/stale/` and run again.
+"""
+import argparse
+import json
+import os
+import shlex
+import shutil
+import signal
+import subprocess
+import sys
+import time
+import tomllib
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parent.parent
+FOURROOMS = "fourrooms"
+DRIFTS = ("periodic", "nonperiodic", "ou", "none")
+SEVERITIES = ("mild", "moderate", "severe")
+
+
+@dataclass(frozen=True)
+class Run:
+    """One cell of the grid: a script run with one env, drift, severity, flag set and seed."""
+    script: str
+    env_id: str
+    drift: str
+    severity: str
+    flag_set: str
+    flags: tuple
+    seed: int
+
+    @property
+    def name(self):
+        return f"{self.script}__{self.env_id}__{self.drift}__{self.severity}__{self.flag_set}__s{self.seed}"
+
+    @property
+    def exp_name(self):
+        return f"{self.script}__{self.drift}__{self.severity}__{self.flag_set}"
+
+
+# Grid ------------------------------------------------------------------------------------------------------------
+GRID_KEYS = ("scripts", "env_ids", "drifts", "severities", "seeds", "flag_sets")
+
+
+def parse_flag_sets(value):
+    """{name: [flags]} from a TOML table (name = "flags" or ["--flag", "value"]) or CLI items "name=flags"."""
+    if isinstance(value, dict):
+        return {k: tuple(shlex.split(v) if isinstance(v, str) else map(str, v)) for k, v in value.items()}
+    sets = {}
+    for item in value:
+        name, sep, flags = item.partition("=")
+        if not sep or not name or "__" in name or "/" in name:
+            raise ValueError(f"a flag set is NAME=FLAGS (NAME without '__' or '/'), got {item!r}")
+        sets[name] = tuple(shlex.split(flags))
+    return sets
+
+
+def expand(grid):
+    """The runs of one grid block (a dict with GRID_KEYS), in a stable order; seeds innermost."""
+    for key in ("scripts", "env_ids", "seeds"):
+        if not grid.get(key):
+            raise ValueError(f"the grid needs at least one of {key}")
+    drifts, severities = grid.get("drifts") or ["periodic"], grid.get("severities") or ["severe"]
+    for d in drifts:
+        if d not in DRIFTS:
+            raise ValueError(f"unknown drift {d!r}: one of {', '.join(DRIFTS)}")
+    for s in severities:
+        if s not in SEVERITIES:
+            raise ValueError(f"unknown severity {s!r}: one of {', '.join(SEVERITIES)}")
+    flag_sets = grid.get("flag_sets") or {"default": ()}
+    return [Run(script.removesuffix(".py"), env_id, drift, severity, fs, tuple(flags), int(seed))
+            for script in grid["scripts"] for env_id in grid["env_ids"] for drift in drifts
+            for severity in severities for fs, flags in flag_sets.items() for seed in grid["seeds"]]
+
+
+def load_grid(path):
+    """The runs of a TOML grid: top-level keys are defaults for each [[grid]] block (or the only block)."""
+    data = tomllib.loads(Path(path).read_text())
+    blocks = data.get("grid") or [{}]
+    defaults = {k: v for k, v in data.items() if k in GRID_KEYS}
+    runs = []
+    for block in blocks:
+        unknown = set(block) - set(GRID_KEYS) - {"name"}
+        if unknown:
+            raise ValueError(f"{path}: unknown grid keys {sorted(unknown)}")
+        merged = {**defaults, **block}
+        merged["flag_sets"] = parse_flag_sets(merged.get("flag_sets") or {"default": []})
+        runs += expand(merged)
+    return dedupe(runs)
+
+
+def dedupe(runs):
+    """Drop repeated cells (two blocks naming the same run); one name with two different flag lists is an error."""
+    seen = {}
+    for run in runs:
+        if run.name in seen and seen[run.name].flags != run.flags:
+            raise ValueError(f"cell {run.name} has two flag lists: {seen[run.name].flags} and {run.flags}")
+        seen.setdefault(run.name, run)
+    return list(seen.values())
+
+
+def flag_value(flags, name, default):
+    """The value of `--name V` (or `--name=V`) in flags; a flag given twice counts its last value, as tyro does."""
+    value = default
+    for i, flag in enumerate(flags):
+        if flag == f"--{name}" and i + 1 < len(flags):
+            value = flags[i + 1]
+        elif flag.startswith(f"--{name}="):
+            value = flag.split("=", 1)[1]
+    return value
+
+
+def flag_values(flags, name):
+    """The values after `--name` up to the next flag (tyro's tuple syntax), or None."""
+    if f"--{name}" not in flags:
+        return None
+    i = len(flags) - 1 - list(reversed(flags)).index(f"--{name}")
+    values = []
+    for flag in flags[i + 1:]:
+        if flag.startswith("--"):
+            break
+        values.append(flag)
+    return values
+
+
+def env_steps(run):
+    """The run's env steps: --total-timesteps, else the script's paper budget (docs/experiments.md)."""
+    total = flag_value(run.flags, "total-timesteps", None)
+    if total is not None:
+        return int(total)
+    if run.env_id == FOURROOMS:  # len(tasks) x steps per task (paper: 4 x 5M)
+        tasks = flag_values(run.flags, "tasks") or [1, 2, 1, 2]
+        return len(tasks) * int(flag_value(run.flags, "steps-per-task", 5_000_000))
+    return 3_000_000 if run.env_id == "humanoid" else 2_000_000  # the bodies' paper budgets
+
+
+# Run folders -----------------------------------------------------------------------------------------------------
+def run_folders(cell_dir):
+    """The script's run folders in a cell folder ({env_id}__{exp_name}__{seed}__{time}), oldest first."""
+    if not cell_dir.is_dir():
+        return []
+    return sorted((p for p in cell_dir.iterdir() if p.is_dir() and p.name.count("__") >= 3),
+                  key=lambda p: (int(p.name.rsplit("__", 1)[1]) if p.name.rsplit("__", 1)[1].isdigit() else 0,
+                                 p.name))
+
+
+def read_summary(run_dir):
+    try:
+        return json.loads((run_dir / "summary.json").read_text())
+    except (OSError, ValueError):
+        return None
+
+
+def state(cell_dir):
+    """("done" | "resume" | "rerun" | "new", the latest run folder or None)."""
+    folders = run_folders(cell_dir)
+    if not folders:
+        return "new", None
+    latest = folders[-1]
+    summary = read_summary(latest)
+    if summary is not None and summary.get("status") == "ok":
+        return "done", latest
+    if (latest / "checkpoint.pt").exists():
+        return "resume", latest
+    return "rerun", latest
+
+
+def command(run, cell_dir, algorithms_dir, python=sys.executable):
+    """(the command line, what it does): a fresh run, a resume from the cell's checkpoint, or a rerun."""
+    what, latest = state(cell_dir)
+    script = str(Path(algorithms_dir) / f"{run.script}.py")
+    if what == "resume":
+        return [python, script, "--resume", str(latest)], what
+    return [python, script, "--seed", str(run.seed), "--env-id", run.env_id, "--drift", run.drift,
+            "--severity", run.severity, "--exp-name", run.exp_name, "--runs-dir", str(cell_dir), *run.flags], what
+
+
+def prepare(run, cell_dir):
+    """Before a fresh run or rerun: write the cell's sweep.json; move a dead run folder aside into stale/."""
+    what, latest = state(cell_dir)
+    manifest = cell_dir / "sweep.json"
+    if manifest.exists():
+        old = json.loads(manifest.read_text())
+        if tuple(old.get("flags", ())) != run.flags:
+            raise ValueError(f"cell {run.name} was run with flags {old.get('flags')}, not {list(run.flags)}")
+    cell_dir.mkdir(parents=True, exist_ok=True)
+    manifest.write_text(json.dumps({**asdict(run), "flags": list(run.flags), "name": run.name}, indent=2))
+    if what == "rerun":
+        (cell_dir / "stale").mkdir(exist_ok=True)
+        shutil.move(str(latest), str(cell_dir / "stale" / latest.name))
+
+
+def launch(run, cell_dir, algorithms_dir, threads=None):
+    """Start one cell (fresh, resumed or rerun), its output appended to {cell}/log.txt; returns (Popen, log)."""
+    prepare(run, cell_dir)
+    cmd, what = command(run, cell_dir, algorithms_dir)
+    env = dict(os.environ)
+    if threads:
+        env.update(OMP_NUM_THREADS=str(threads), MKL_NUM_THREADS=str(threads))
+    log = open(cell_dir / "log.txt", "a")
+    log.write(f"# {time.strftime('%Y-%m-%d %H:%M:%S')} {what}: {shlex.join(cmd)}\n")
+    log.flush()
+    print(f"sweep: {what} {run.name}", file=sys.stderr, flush=True)
+    return subprocess.Popen(cmd, cwd=ROOT, env=env, stdout=log, stderr=subprocess.STDOUT), log
+
+
+# Local backend ---------------------------------------------------------------------------------------------------
+def fmt_time(seconds):
+    seconds = int(seconds)
+    return f"{seconds // 3600}:{seconds // 60 % 60:02d}:{seconds % 60:02d}"
+
+
+class Progress:
+    """Whole-sweep progress: runs done / running / failed, and an ETA from the env steps finished so far."""
+
+    def __init__(self, total_runs, total_steps, skipped, stream=sys.stderr):
+        self.total_runs, self.total_steps, self.skipped, self.stream = total_runs, total_steps, skipped, stream
+        self.done = self.failed = self.steps_done = 0
+        self.start = time.time()
+
+    def line(self, running, now=None):
+        elapsed = (now or time.time()) - self.start
+        left = self.total_steps - self.steps_done
+        eta = fmt_time(left / (self.steps_done / elapsed)) if self.steps_done and elapsed > 0 else "-"
+        return (f"sweep: {self.done + self.failed}/{self.total_runs} runs finished ({self.done} ok, {self.failed} "
+                f"failed), {running} running, {self.skipped} skipped as done; elapsed {fmt_time(elapsed)} ETA {eta}")
+
+    def show(self, running):
+        print(self.line(running), file=self.stream, flush=True)
+
+
+def run_local(runs, runs_dir, algorithms_dir, workers, threads, interval=10.0):
+    """A pool of `workers` runs at a time; returns the number of failed runs (130 after a Ctrl-C)."""
+    todo = [r for r in runs if state(runs_dir / r.name)[0] != "done"]
+    progress = Progress(len(todo), sum(env_steps(r) for r in todo), len(runs) - len(todo))
+    queue, running, stopping = list(todo), {}, False
+    last_line = 0.0
+    try:
+        while queue or running:
+            while queue and len(running) < workers and not stopping:
+                run = queue.pop(0)
+                running[run] = launch(run, runs_dir / run.name, algorithms_dir, threads)
+            for run, (proc, log) in list(running.items()):
+                rc = proc.poll()
+                if rc is None:
+                    continue
+                log.close()
+                del running[run]
+                if rc == 0:
+                    progress.done += 1
+                    progress.steps_done += env_steps(run)
+                else:
+                    progress.failed += 1
+                    print(f"sweep: {run.name} exited with status {rc}; log in {runs_dir / run.name / 'log.txt'}",
+                          file=sys.stderr, flush=True)
+            if time.time() - last_line >= interval or not (queue or running):
+                progress.show(len(running))
+                last_line = time.time()
+            time.sleep(0.2)
+    except KeyboardInterrupt:  # the runs got the same Ctrl-C (one process group): they checkpoint and exit
+        print("sweep: stopping; each run writes a checkpoint at the end of its episode (Ctrl-C again to stop now)",
+              file=sys.stderr, flush=True)
+        for proc, log in running.values():
+            try:
+                proc.wait()
+            except KeyboardInterrupt:
+                for p, _ in running.values():
+                    p.kill()
+                break
+        print("sweep: interrupted; run the same command again to resume", file=sys.stderr)
+        return 130
+    return progress.failed
+
+
+# Slurm backend (submitit) ----------------------------------------------------------------------------------------
+class Job:
+    """A submitit job running one cell; on pre-emption or time limit it stops its run (a checkpoint at the end of
+    the episode), and the requeued job resumes the run from that checkpoint."""
+
+    def __init__(self, run, cell_dir, algorithms_dir, threads):
+        self.run, self.cell_dir, self.algorithms_dir, self.threads = run, Path(cell_dir), algorithms_dir, threads
+        self._proc = None
+
+    def __getstate__(self):
+        return {k: v for k, v in self.__dict__.items() if k != "_proc"}
+
+    def __setstate__(self, d):
+        self.__dict__.update(d, _proc=None)
+
+    def __call__(self):
+        self._proc, log = launch(self.run, self.cell_dir, self.algorithms_dir, self.threads)
+        with log:
+            rc = self._proc.wait()
+        if rc != 0:
+            raise RuntimeError(f"{self.run.name} exited with status {rc}; log in {self.cell_dir / 'log.txt'}")
+        return self.run.name
+
+    def checkpoint(self, *args, **kwargs):
+        """submitit calls this on the time-limit / pre-emption signal: Ctrl-C the run, wait for its checkpoint."""
+        import submitit
+
+        if self._proc is not None and self._proc.poll() is None:
+            self._proc.send_signal(signal.SIGINT)
+            try:
+                self._proc.wait(timeout=600)
+            except subprocess.TimeoutExpired:
+                self._proc.kill()  # the last periodic checkpoint stays
+        return submitit.helpers.DelayedSubmission(Job(self.run, self.cell_dir, self.algorithms_dir, self.threads))
+
+
+def slurm_parameters(args):
+    """submitit's parameters for the executor (AutoExecutor drops the slurm_* ones on the local cluster)."""
+    params = dict(name=args.job_name, timeout_min=args.time, cpus_per_task=args.cpus_per_task,
+                  gpus_per_node=args.gpus, slurm_array_parallelism=args.array_parallelism,
+                  slurm_signal_delay_s=args.signal_delay, nodes=1, tasks_per_node=1, mem_gb=args.mem_gb)
+    if args.partition:
+        params["slurm_partition"] = args.partition
+    if args.account:
+        params["slurm_account"] = args.account
+    if args.qos:
+        params["slurm_qos"] = args.qos
+    return params
+
+
+def jobs(runs, runs_dir, algorithms_dir, threads):
+    """The job list: one Job per cell that is not done."""
+    return [Job(r, runs_dir / r.name, algorithms_dir, threads) for r in runs if state(runs_dir / r.name)[0] != "done"]
+
+
+def run_submitit(runs, runs_dir, algorithms_dir, args, cluster):
+    """Submit the job list as one array job (submitit); waits for the jobs with --wait (always on the local
+    cluster). Returns the number of failed jobs (0 when not waiting)."""
+    import submitit
+
+    todo = jobs(runs, runs_dir, algorithms_dir, args.cpus_per_task)
+    print(f"sweep: {len(todo)} jobs to submit, {len(runs) - len(todo)} runs already done", file=sys.stderr)
+    if not todo:
+        return 0
+    executor = submitit.AutoExecutor(folder=runs_dir / "submitit" / "%j", cluster=cluster)
+    executor.update_parameters(**slurm_parameters(args))
+    with executor.batch():
+        submitted = [executor.submit(job) for job in todo]
+    print(f"sweep: submitted {len(submitted)} jobs ({submitted[0].job_id} ...); logs in {runs_dir / 'submitit'}",
+          file=sys.stderr)
+    if not (args.wait or cluster == "local"):
+        return 0
+    failed = 0
+    for job, sub in zip(todo, submitted):
+        try:
+            sub.result()
+        except Exception as e:  # noqa: BLE001 - report every failed job, not only the first
+            failed += 1
+            print(f"sweep: job {sub.job_id} ({job.run.name}) failed: {str(e).strip().splitlines()[-1]}",
+                  file=sys.stderr)
+    print(f"sweep: {len(todo) - failed} jobs ok, {failed} failed", file=sys.stderr)
+    return failed
+
+
+# Command line ----------------------------------------------------------------------------------------------------
+def parse_args(argv=None):
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0], formatter_class=argparse.RawTextHelpFormatter)
+    p.add_argument("grid", nargs="?", help="a TOML grid (experiments/paper/*.toml); or give the grid as flags")
+    p.add_argument("--scripts", nargs="+", help="algorithm scripts (names in algorithms/, without .py)")
+    p.add_argument("--env-ids", nargs="+", help="env ids (cheetah, walker, quadruped, humanoid, fourrooms, ...)")
+    p.add_argument("--drifts", nargs="+", help="drift processes (default: periodic)")
+    p.add_argument("--severities", nargs="+", help="drift severities (default: severe)")
+    p.add_argument("--seeds", nargs="+", type=int, help="seeds")
+    p.add_argument("--flags", nargs="+", metavar="NAME=FLAGS", help="named extra flag sets, e.g. 'k3=--num-consolidation-variables 3'")
+    p.add_argument("--runs-dir", default="runs/sweep", help="folder of the sweep's cells (default: runs/sweep)")
+    p.add_argument("--backend", choices=["local", "slurm", "submitit-local"], default="local",
+                   help="local: a process pool here; slurm: submitit array jobs;\nsubmitit-local: the slurm code path "
+                        "with submitit's local executor (no cluster)")
+    p.add_argument("--dry-run", action="store_true", help="list the runs and the total env steps; run nothing")
+    p.add_argument("--workers", type=int, default=1, help="local: runs at a time (default 1)")
+    p.add_argument("--threads", type=int, help="local: OMP_NUM_THREADS per run (default: cores // workers)")
+    p.add_argument("--skip-missing", action="store_true", help="leave out runs whose script is not there")
+    p.add_argument("--algorithms-dir", default=str(ROOT / "algorithms"), help="where the scripts are")
+    s = p.add_argument_group("slurm")
+    s.add_argument("--partition", help="Slurm partition")
+    s.add_argument("--account", help="Slurm account")
+    s.add_argument("--qos", help="Slurm QOS")
+    s.add_argument("--time", type=int, default=2880, help="time limit of a job in minutes (default 2880, two days);"
+                   "\na job that reaches it is requeued and resumes from its checkpoint")
+    s.add_argument("--gpus", type=int, default=1, help="GPUs per job (default 1)")
+    s.add_argument("--cpus-per-task", type=int, default=8, help="CPUs per job, also its OMP_NUM_THREADS (default 8)")
+    s.add_argument("--mem-gb", type=int, default=32, help="memory per job in GB (default 32)")
+    s.add_argument("--array-parallelism", type=int, default=64, help="jobs of the array running at once (default 64)")
+    s.add_argument("--signal-delay", type=int, default=300, help="seconds before the time limit at which a job "
+                   "stops its run for a checkpoint (default 300)")
+    s.add_argument("--job-name", default="fast-slow-sf", help="Slurm job name")
+    s.add_argument("--wait", action="store_true", help="wait for the jobs and report failures")
+    return p.parse_args(argv)
+
+
+def grid_runs(args):
+    if args.grid:
+        if any(getattr(args, k) for k in ("scripts", "env_ids", "drifts", "severities", "seeds", "flags")):
+            raise ValueError("give either a TOML grid or the grid flags, not both")
+        return load_grid(args.grid)
+    flag_sets = parse_flag_sets(args.flags) if args.flags else {"default": ()}
+    return dedupe(expand(dict(scripts=args.scripts, env_ids=args.env_ids, drifts=args.drifts,
+                              severities=args.severities, seeds=args.seeds, flag_sets=flag_sets)))
+
+
+def dry_run(runs, runs_dir, missing, stream=sys.stdout):
+    """Print one line per run (its state and env steps) and the totals; returns the totals dict."""
+    counts = {"new": 0, "rerun": 0, "resume": 0, "done": 0}
+    for run in runs:
+        what = state(runs_dir / run.name)[0]
+        counts[what] += 1
+        note = "  (script missing)" if run.script in missing else ""
+        print(f"{what:6s} {env_steps(run):>11,d}  {run.name}  {shlex.join(run.flags)}{note}", file=stream)
+    todo = [r for r in runs if state(runs_dir / r.name)[0] != "done"]
+    totals = dict(runs=len(runs), env_steps=sum(env_steps(r) for r in runs), to_run=len(todo),
+                  env_steps_to_run=sum(env_steps(r) for r in todo), missing=sorted(missing), **counts)
+    print(f"{totals['runs']} runs, {totals['env_steps']:,d} env steps; to run: {totals['to_run']} runs "
+          f"({counts['new']} new, {counts['resume']} to resume, {counts['rerun']} to rerun), "
+          f"{totals['env_steps_to_run']:,d} env steps; {counts['done']} done", file=stream)
+    if missing:
+        print(f"scripts not there yet: {', '.join(sorted(missing))}", file=stream)
+    return totals
+
+
+def main(argv=None):
+    args = parse_args(argv)
+    try:
+        runs = grid_runs(args)
+    except (ValueError, tomllib.TOMLDecodeError, OSError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    runs_dir = Path(args.runs_dir).resolve()
+    missing = {r.script for r in runs if not (Path(args.algorithms_dir) / f"{r.script}.py").exists()}
+    if args.dry_run:
+        dry_run(runs, runs_dir, missing)
+        return 0
+    if missing and not args.skip_missing:
+        print(f"error: scripts not found in {args.algorithms_dir}: {', '.join(sorted(missing))} "
+              f"(--skip-missing leaves their runs out)", file=sys.stderr)
+        return 2
+    runs = [r for r in runs if r.script not in missing]
+    if args.workers < 1:
+        print(f"error: --workers must be >= 1, got {args.workers}", file=sys.stderr)
+        return 2
+    try:
+        if args.backend == "local":
+            threads = args.threads or max(1, (os.cpu_count() or 1) // args.workers)
+            failed = run_local(runs, runs_dir, args.algorithms_dir, args.workers, threads)
+        else:
+            failed = run_submitit(runs, runs_dir, args.algorithms_dir, args,
+                                  "slurm" if args.backend == "slurm" else "local")
+    except ValueError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    return 130 if failed == 130 else (1 if failed else 0)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,409 @@
+"""experiments/sweep.py and experiments/plot.py: the grid and its run names, which runs a rerun skips, resumes or
+reruns, the dry-run counts of the paper grids, the Slurm job list, the bootstrap CI by hand, the figures' data on
+hand-made runs; slow: sweeps of a fake script (local pool and submitit's local executor) and one real tiny sweep."""
+import json
+import os
+import pickle
+import signal
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from util import ROOT, user_env
+
+sys.path.insert(0, str(ROOT / "experiments"))
+import plot  # noqa: E402
+import sweep  # noqa: E402
+
+PAPER = ROOT / "experiments" / "paper"
+
+
+def grid(**kw):
+    return dict(dict(scripts=["td3", "sf_sc"], env_ids=["cheetah"], drifts=["none", "periodic"], seeds=[1, 2],
+                     flag_sets={"default": ()}), **kw)
+
+
+# Grid and run names ----------------------------------------------------------------------------------------------
+def test_grid_expands_every_combination_with_deterministic_names():
+    runs = sweep.expand(grid(flag_sets={"a": ("--x", "1"), "b": ()}))
+    assert len(runs) == 2 * 1 * 2 * 1 * 2 * 2  # scripts x envs x drifts x severities (default severe) x sets x seeds
+    assert runs[0].name == "td3__cheetah__none__severe__a__s1"
+    assert runs[1].name == "td3__cheetah__none__severe__a__s2"  # seeds innermost
+    assert runs[2].name == "td3__cheetah__none__severe__b__s1"
+    assert runs[-1].name == "sf_sc__cheetah__periodic__severe__b__s2"
+    assert runs[0].exp_name == "td3__none__severe__a" and runs[0].flags == ("--x", "1")
+    assert len({r.name for r in runs}) == len(runs)
+    assert [r.name for r in sweep.expand(grid())] == [r.name for r in sweep.expand(grid())]
+
+
+def test_grid_refuses_unknown_values_and_conflicting_cells():
+    with pytest.raises(ValueError, match="drift"):
+        sweep.expand(grid(drifts=["sine"]))
+    with pytest.raises(ValueError, match="severity"):
+        sweep.expand(grid(severities=["extreme"]))
+    with pytest.raises(ValueError, match="seeds"):
+        sweep.expand(grid(seeds=[]))
+    a, b = sweep.expand(grid(flag_sets={"x": ("--a",)})), sweep.expand(grid(flag_sets={"x": ("--b",)}))
+    with pytest.raises(ValueError, match="two flag lists"):
+        sweep.dedupe(a + b)
+    assert len(sweep.dedupe(a + a)) == len(a)
+    assert sweep.parse_flag_sets(["k3=--num-consolidation-variables 3", "none="]) == {
+        "k3": ("--num-consolidation-variables", "3"), "none": ()}
+    with pytest.raises(ValueError):
+        sweep.parse_flag_sets(["no_equals_sign"])
+
+
+def test_toml_grid_blocks_take_the_top_level_defaults(tmp_path):
+    path = tmp_path / "g.toml"
+    path.write_text('seeds = [1, 2, 3]\ndrifts = ["ou"]\nflag_sets = { base = "--a 1" }\n'
+                    '[[grid]]\nscripts = ["td3"]\nenv_ids = ["walker", "cheetah"]\n'
+                    '[[grid]]\nscripts = ["dqn"]\nenv_ids = ["fourrooms"]\nseeds = [7]\n'
+                    'flag_sets = { k3 = ["--k", "3"], base = ["--a", "1"] }\n')
+    runs = sweep.load_grid(path)
+    assert [r.name for r in runs] == [f"td3__{e}__ou__severe__base__s{s}" for e in ("walker", "cheetah")
+                                      for s in (1, 2, 3)] + ["dqn__fourrooms__ou__severe__k3__s7",
+                                                             "dqn__fourrooms__ou__severe__base__s7"]
+    assert runs[0].flags == ("--a", "1") and runs[-2].flags == ("--k", "3")
+
+
+def test_env_steps_follow_the_flags_and_the_paper_budgets():
+    run = sweep.expand(grid())[0]
+    assert sweep.env_steps(run) == 2_000_000
+    assert sweep.env_steps(run.__class__(**{**run.__dict__, "env_id": "humanoid"})) == 3_000_000
+    assert sweep.env_steps(run.__class__(**{**run.__dict__, "flags": ("--total-timesteps", "5000")})) == 5000
+    four = run.__class__(**{**run.__dict__, "script": "dqn", "env_id": "fourrooms"})
+    assert sweep.env_steps(four) == 20_000_000
+    assert sweep.env_steps(four.__class__(**{**four.__dict__, "flags": ("--tasks", "1", "2", "--steps-per-task",
+                                                                       "300", "--seed-offset")})) == 600
+
+
+# Skip finished, resume interrupted, rerun failed -----------------------------------------------------------------
+def fake_run_folder(cell, t, status=None, checkpoint=False):
+    d = cell / f"cheetah__exp__1__{t}"
+    d.mkdir(parents=True)
+    if status:
+        (d / "summary.json").write_text(json.dumps({"status": status}))
+    if checkpoint:
+        (d / "checkpoint.pt").write_bytes(b"x")
+    return d
+
+
+def test_cell_states_on_hand_made_run_folders(tmp_path):
+    run = sweep.expand(grid())[0]
+    cell = tmp_path / run.name
+    assert sweep.state(cell) == ("new", None)
+    cmd, what = sweep.command(run, cell, "algos", python="py")
+    assert what == "new" and cmd[:2] == ["py", str(Path("algos") / "td3.py")]
+    assert cmd[cmd.index("--runs-dir") + 1] == str(cell) and cmd[cmd.index("--exp-name") + 1] == run.exp_name
+    old = fake_run_folder(cell, 100, "failed")
+    assert sweep.state(cell) == ("rerun", old)  # failed, no checkpoint
+    newer = fake_run_folder(cell, 200, "interrupted", checkpoint=True)
+    assert sweep.state(cell) == ("resume", newer)  # the latest by its unix time, not the older
+    assert sweep.command(run, cell, "algos", python="py")[0] == ["py", str(Path("algos") / "td3.py"), "--resume",
+                                                                 str(newer)]
+    (newer / "checkpoint.pt").unlink()
+    (newer / "summary.json").unlink()  # killed before its first checkpoint: no summary, no checkpoint
+    assert sweep.state(cell) == ("rerun", newer)
+    sweep.prepare(run, cell)  # a rerun moves the dead folder aside
+    assert (cell / "stale" / newer.name).is_dir() and sweep.state(cell) == ("rerun", old)
+    assert json.loads((cell / "sweep.json").read_text())["name"] == run.name
+    done = fake_run_folder(cell, 300, "ok", checkpoint=False)
+    assert sweep.state(cell) == ("done", done)
+    other = run.__class__(**{**run.__dict__, "flags": ("--other",)})
+    with pytest.raises(ValueError, match="was run with flags"):
+        sweep.prepare(other, cell)
+
+
+def paper_totals(name, runs_dir):
+    runs = sweep.load_grid(PAPER / f"{name}.toml")
+    with open(os.devnull, "w") as null:
+        return sweep.dry_run(runs, runs_dir, set(), stream=null), runs
+
+
+def test_dry_run_counts_of_the_paper_grids(tmp_path):
+    totals, _ = paper_totals("fig4_bodies", tmp_path)
+    # 8 methods x 5 seeds on 3 bodies at 2M steps, and on humanoid at 3M
+    assert (totals["runs"], totals["env_steps"]) == (160, 8 * 5 * (3 * 2_000_000 + 3_000_000))
+    totals, _ = paper_totals("fig3_fourrooms", tmp_path)
+    assert (totals["runs"], totals["env_steps"]) == (35, 35 * 4 * 5_000_000)
+    totals, runs = paper_totals("k_sweep", tmp_path)
+    # bodies: sf_sc K 3, 6, 9 and sf; four rooms: dqn_sf_sc K 3, 6, 9 and dqn_sf; 5 seeds each
+    assert (totals["runs"], totals["env_steps"]) == (4 * 4 * 5 + 4 * 5, 4 * 5 * 9_000_000 + 4 * 5 * 20_000_000)
+    assert {r.flag_set for r in runs} == {"k3", "k6", "paper"}
+    for r in runs[:3]:  # finished cells of the grid are not counted as to run
+        fake_run_folder(tmp_path / r.name, 1, "ok")
+    fake_run_folder(tmp_path / runs[3].name, 1, "interrupted", checkpoint=True)
+    totals, _ = paper_totals("k_sweep", tmp_path)
+    assert (totals["done"], totals["resume"], totals["to_run"]) == (3, 1, 97)
+    assert totals["env_steps_to_run"] == totals["env_steps"] - 3 * sweep.env_steps(runs[0])
+    fig1 = {r.name for r in paper_totals("fig1_humanoid", tmp_path)[1]}
+    assert fig1 <= {r.name for r in paper_totals("fig4_bodies", tmp_path)[1]}  # shared cells run once
+
+
+def test_every_paper_grid_loads():
+    for path in PAPER.glob("*.toml"):
+        assert sweep.load_grid(path), path
+
+
+def test_slurm_job_list_and_parameters(tmp_path):
+    args = sweep.parse_args(["--backend", "slurm", "--partition", "gpu", "--time", "600", "--gpus", "2",
+                             "--cpus-per-task", "4", "--array-parallelism", "10", "--signal-delay", "120"])
+    params = sweep.slurm_parameters(args)
+    assert params["slurm_partition"] == "gpu" and params["timeout_min"] == 600 and params["gpus_per_node"] == 2
+    assert params["cpus_per_task"] == 4 and params["slurm_array_parallelism"] == 10
+    assert params["slurm_signal_delay_s"] == 120
+    runs = sweep.expand(grid())
+    fake_run_folder(tmp_path / runs[0].name, 1, "ok")
+    jobs = sweep.jobs(runs, tmp_path, "algos", 4)
+    assert [j.run for j in jobs] == runs[1:] and jobs[0].cell_dir == tmp_path / runs[1].name and jobs[0].threads == 4
+    jobs[0]._proc = object()  # a live Popen is never pickled with a requeued job
+    clone = pickle.loads(pickle.dumps(jobs[0]))
+    assert clone._proc is None and clone.run == jobs[0].run
+    requeued = jobs[1].checkpoint()  # nothing running: the requeued submission is the same cell
+    assert requeued.function.run == jobs[1].run and requeued.function.cell_dir == jobs[1].cell_dir
+
+
+def test_progress_line_counts_and_eta():
+    p = sweep.Progress(total_runs=4, total_steps=1000, skipped=2)
+    assert p.line(running=2, now=p.start + 5).endswith("ETA -")
+    p.done, p.failed, p.steps_done = 1, 1, 250
+    line = p.line(running=2, now=p.start + 10)
+    assert "2/4 runs finished (1 ok, 1 failed), 2 running, 2 skipped" in line
+    assert line.endswith("elapsed 0:00:10 ETA 0:00:30")  # 750 steps left at 25 steps/s
+
+
+# Statistics ------------------------------------------------------------------------------------------------------
+def test_bootstrap_ci_by_hand():
+    # two seeds: the resampled means are 1, 1.5, 2 (prob. 1/4, 1/2, 1/4): the 2.5 / 97.5 percentiles are 1 and 2
+    assert tuple(map(float, plot.ci([1.0, 2.0]))) == (1.5, 1.0, 2.0)
+    # [0, 0, 3]: the mean of a resample is the number of 3s drawn, Binomial(3, 1/3): P(0) = 8/27 > 2.5 %, so the
+    # low end is 0; P(3) = 1/27 > 2.5 %, so the high end is 3
+    assert tuple(map(float, plot.ci([0.0, 0.0, 3.0]))) == (1.0, 0.0, 3.0)
+    assert tuple(map(float, plot.ci([4.0]))) == (4.0, 4.0, 4.0)
+    assert tuple(map(float, plot.ci([2.0, 2.0, 2.0]))) == (2.0, 2.0, 2.0)
+    rng = np.random.default_rng(0)
+    data = rng.normal(size=(5, 3))
+    mean, low, high = plot.ci(data)  # column by column, as 1-D
+    for j in range(3):
+        assert np.allclose([mean[j], low[j], high[j]], plot.ci(data[:, j]))
+    assert np.all(low < mean) and np.all(mean < high)
+
+
+# plot.py on hand-made runs ---------------------------------------------------------------------------------------
+def write_events(run_dir, tags):
+    """TensorBoard events with {tag: [(step, value)]}, written by TensorBoard's own writer."""
+    from tensorboard.compat.proto import event_pb2, summary_pb2
+    from tensorboard.summary.writer.event_file_writer import EventFileWriter
+
+    writer = EventFileWriter(str(run_dir))
+    for tag, points in tags.items():
+        for step, value in points:
+            summary = summary_pb2.Summary(value=[summary_pb2.Summary.Value(tag=tag, simple_value=value)])
+            writer.add_event(event_pb2.Event(step=step, wall_time=time.time(), summary=summary))
+    writer.close()
+
+
+def fake_cell(runs_dir, script, env_id, seed, returns, flag_set="default", status="ok", args=None, extra=None):
+    run = sweep.Run(script, env_id, "periodic", "severe", flag_set, (), seed)
+    cell = runs_dir / run.name
+    cell.mkdir(parents=True)
+    (cell / "sweep.json").write_text(json.dumps({**run.__dict__, "flags": []}))
+    d = cell / f"{env_id}__{run.exp_name}__{seed}__1000"
+    d.mkdir()
+    steps = [0, 100, 200][:len(returns)]
+    summary = dict(status=status, eval_steps=steps, eval_returns=returns, final_eval_return=returns[-1],
+                   auc=float(np.trapezoid(returns, steps)), sps=100.0 * seed, global_step=200,
+                   args=dict(env_id=env_id, drift="periodic", severity="severe", seed=seed, exp_name=run.exp_name,
+                             **(args or {})), **(extra or {}))
+    (d / "summary.json").write_text(json.dumps(summary))
+    return d
+
+
+def test_plot_writes_every_figure_with_the_right_curves_and_seeds(tmp_path, monkeypatch):
+    runs_dir = tmp_path / "runs"
+    for seed, r in ((1, [0.0, 1.0, 2.0]), (2, [0.0, 3.0, 4.0])):
+        fake_cell(runs_dir, "td3", "cheetah", seed, r)
+        d = fake_cell(runs_dir, "sf_sc", "cheetah", seed, [0.0, 2.0, 6.0], args={"num_consolidation_variables": 9})
+        write_events(d, {"attention/u2": [(100, 0.6), (200, 0.5 + 0.1 * seed)], "attention/u3": [(100, 0.4)]})
+        fake_cell(runs_dir, "sf_sc", "cheetah", seed, [0.0, 1.0, 1.0], flag_set="k3",
+                  args={"num_consolidation_variables": 3})
+        fake_cell(runs_dir, "sf", "cheetah", seed, [0.0, 0.0, 1.0])
+        fake_cell(runs_dir, "dqn_sf", "fourrooms", seed, [0.0, 1.0], args={"steps_per_task": 100},
+                  extra={"steps_to_threshold_length": [50, None if seed == 1 else 30]})
+    fake_cell(runs_dir, "td3", "cheetah", 3, [9.0, 9.0, 9.0], status="failed")  # left out: not finished
+    (runs_dir / "td3__cheetah__periodic__severe__default__s1" / "stale" / "x__y__1__1").mkdir(parents=True)
+    # the saved-model count is checked on real runs (the slow sweep test); here sf has 15 parameters
+    monkeypatch.setattr(plot, "param_count", lambda r: 15 if r["script"] == "sf" else None)
+
+    runs = plot.load_runs(runs_dir)
+    assert len(runs) == 11
+    figures = plot.make_figures(runs, tmp_path / "out")
+    exp = "cheetah__periodic__severe"
+    expected = {f"{kind}_{exp}.png" for kind in ("curves", "auc", "k_sweep", "attention", "capacity")}
+    expected |= {"curves_fourrooms__periodic__severe.png", "auc_fourrooms__periodic__severe.png",
+                 "steps_fourrooms__periodic__severe.png", "throughput_cheetah.png", "throughput_fourrooms.png"}
+    assert set(figures) == expected
+    assert all((tmp_path / "out" / f).stat().st_size > 1000 for f in expected)
+    curves = figures[f"curves_{exp}.png"]
+    assert set(curves) == {"td3", "sf_sc", "sf_sc [k3]", "sf"}  # the failed seed 3 is not a curve
+    assert curves["td3"]["seeds"] == [1, 2] and curves["td3"]["mean"] == [0.0, 2.0, 3.0]
+    assert curves["td3"]["x"] == [0.0, 100.0, 200.0]
+    assert curves["td3"]["low"][1] == 1.0 and curves["td3"]["high"][1] == 3.0
+    auc = figures[f"auc_{exp}.png"]
+    assert auc["td3"]["values"] == [200.0, 500.0] and auc["td3"]["mean"] == 350.0
+    assert list(figures[f"k_sweep_{exp}.png"]) == ["0", "3", "9"]
+    assert figures[f"k_sweep_{exp}.png"]["9"]["mean"] == 500.0
+    att = figures[f"attention_{exp}.png"]
+    assert list(att) == ["sf_sc"] and list(att["sf_sc"]) == ["u2", "u3"]
+    assert att["sf_sc"]["u2"]["x"] == [100, 200] and att["sf_sc"]["u2"]["seeds"] == 2
+    assert np.allclose(att["sf_sc"]["u2"]["mean"], [0.6, 0.65])
+    assert figures[f"capacity_{exp}.png"] == {"sf": dict(params=15, mean=50.0, low=50.0, high=50.0,
+                                                         values=[50.0, 50.0], seeds=[1, 2])}
+    steps = figures["steps_fourrooms__periodic__severe.png"]["dqn_sf"]
+    assert steps["mean"] == [50.0, 65.0] and steps["seeds"] == 2  # a segment never solved counts its 100 steps
+    assert figures["throughput_cheetah.png"]["td3"]["values"] == [100.0, 200.0]
+    table = (tmp_path / "out" / "results.md").read_text()
+    assert "| td3 | 2 | 3.0 [2.0, 4.0] | 350.0 [200.0, 500.0] | - | 150.0 [100.0, 200.0] |" in table
+    assert "| dqn_sf | 2 | 1.0 [1.0, 1.0] | 50.0 [50.0, 50.0] | 115 [80, 150] |" in table
+    assert "Left out, not finished: 1 runs" in table and "## fourrooms, drift periodic, severe" in table
+    assert json.loads((tmp_path / "out" / "figures.json").read_text())[f"auc_{exp}.png"]["td3"]["mean"] == 350.0
+
+
+# Subprocess sweeps -----------------------------------------------------------------------------------------------
+FAKE = '''import argparse, json, os, signal, sys, time
+from pathlib import Path
+p = argparse.ArgumentParser()
+for name in ("--env-id", "--drift", "--severity", "--exp-name", "--runs-dir", "--resume"):
+    p.add_argument(name)
+p.add_argument("--seed", type=int)
+p.add_argument("--total-timesteps", type=int, default=100)
+a = p.parse_args()
+with open(os.environ["FAKE_LOG"], "a") as f:
+    f.write(json.dumps([Path(__file__).stem] + sys.argv[1:]) + "\\n")
+if a.resume:
+    d = Path(a.resume)
+    args = json.loads((d / "checkpoint.pt").read_text())
+else:
+    args = vars(a)
+    d = Path(a.runs_dir) / f"{a.env_id}__{a.exp_name}__{a.seed}__{int(time.time())}"
+    d.mkdir(parents=True)
+(d / "checkpoint.pt").write_text(json.dumps(args))
+stop = []
+signal.signal(signal.SIGINT, lambda *_: stop.append(1))
+if not a.resume and os.environ.get("FAKE_DIE") == f"{Path(__file__).stem}:{a.seed}":
+    os.kill(os.getpid(), signal.SIGKILL)  # killed outright, as by a pre-emption, after a checkpoint
+for _ in range(int(os.environ.get("FAKE_SLEEP", "0"))):
+    time.sleep(0.1)
+    if stop:
+        (d / "summary.json").write_text(json.dumps(dict(status="interrupted", args=args)))
+        sys.exit(130)
+(d / "summary.json").write_text(json.dumps(dict(status="ok", args=args, eval_steps=[0, 100],
+                                                eval_returns=[0.0, float(args["seed"])], auc=1.0, sps=1.0)))
+(d / "checkpoint.pt").unlink()
+'''
+
+
+@pytest.fixture
+def fake(tmp_path):
+    algos = tmp_path / "algos"
+    algos.mkdir()
+    for name in ("fake_a", "fake_b"):
+        (algos / f"{name}.py").write_text(FAKE)
+    env = {**user_env(), "FAKE_LOG": str(tmp_path / "calls.jsonl")}
+    return algos, env, tmp_path / "calls.jsonl"
+
+
+def sweep_cmd(algos, runs_dir, *extra):
+    return [sys.executable, "experiments/sweep.py", "--scripts", "fake_a", "fake_b", "--env-ids", "cheetah",
+            "--seeds", "1", "2", "--flags", "tiny=--total-timesteps 100", "--runs-dir", str(runs_dir),
+            "--algorithms-dir", str(algos), *extra]
+
+
+def calls(log):
+    return [json.loads(line) for line in log.read_text().splitlines()] if log.exists() else []
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("backend", ["local", "submitit-local"])
+def test_sweep_reruns_only_the_killed_run_and_resumes_it(fake, tmp_path, backend):
+    algos, env, log = fake
+    runs_dir = tmp_path / "runs"
+    env["FAKE_DIE"] = "fake_b:2"
+    extra = ["--backend", backend, "--workers", "2"] + (["--gpus", "0"] if backend != "local" else [])
+    first = subprocess.run(sweep_cmd(algos, runs_dir, *extra), cwd=ROOT, env=env, capture_output=True, text=True,
+                           timeout=120)
+    assert first.returncode == 1, first.stderr  # one run failed
+    assert sorted((c[0], c[c.index("--seed") + 1]) for c in calls(log)) == [
+        ("fake_a", "1"), ("fake_a", "2"), ("fake_b", "1"), ("fake_b", "2")]
+    killed = runs_dir / "fake_b__cheetah__periodic__severe__tiny__s2"
+    assert sweep.state(killed)[0] == "resume"
+    log.unlink()
+    del env["FAKE_DIE"]
+    second = subprocess.run(sweep_cmd(algos, runs_dir, *extra), cwd=ROOT, env=env, capture_output=True, text=True,
+                            timeout=120)
+    assert second.returncode == 0, second.stderr
+    (call,) = calls(log)  # only the killed run, from its checkpoint
+    assert call[0] == "fake_b" and call[1:] == ["--resume", str(sweep.state(killed)[1])]
+    assert all(sweep.state(runs_dir / r.name)[0] == "done" for r in sweep.expand(dict(
+        scripts=["fake_a", "fake_b"], env_ids=["cheetah"], seeds=[1, 2], flag_sets={"tiny": ()})))
+    third = subprocess.run(sweep_cmd(algos, runs_dir, *extra, "--dry-run"), cwd=ROOT, env=env, capture_output=True,
+                           text=True, timeout=60)
+    assert "to run: 0 runs" in third.stdout and third.stdout.count("done ") == 4
+
+
+@pytest.mark.slow
+def test_a_preempted_job_stops_its_run_for_a_checkpoint_and_the_requeued_job_resumes(fake, tmp_path):
+    algos, env, log = fake
+    os.environ["FAKE_LOG"], os.environ["FAKE_SLEEP"] = env["FAKE_LOG"], "100"
+    try:
+        run = sweep.expand(dict(scripts=["fake_a"], env_ids=["cheetah"], seeds=[1]))[0]
+        job = sweep.Job(run, tmp_path / "runs" / run.name, algos, 1)
+        result = {}
+        thread = threading.Thread(target=lambda: result.update(error=pytest.raises(RuntimeError, job)))
+        thread.start()
+        while job._proc is None or not list((tmp_path / "runs" / run.name).glob("*/checkpoint.pt")):
+            time.sleep(0.05)
+        requeued = job.checkpoint()  # what submitit calls on the time-limit / pre-emption signal
+        thread.join(30)
+        assert "status 130" in str(result["error"].value)
+        assert sweep.state(job.cell_dir)[0] == "resume"
+        os.environ["FAKE_SLEEP"] = "0"
+        assert requeued.function() == run.name  # the requeued job
+        assert calls(log)[-1][1] == "--resume" and sweep.state(job.cell_dir)[0] == "done"
+    finally:
+        del os.environ["FAKE_LOG"], os.environ["FAKE_SLEEP"]
+
+
+@pytest.mark.slow
+def test_real_tiny_sweep_of_td3_and_its_figures(tmp_path):
+    from test_continuous import TINY
+
+    tiny = [("1000" if f == "2000" else f) for f in TINY]  # 1000 steps: learning starts at 500
+    flags = " ".join(f for f in tiny if f not in ("--env-id", "cheetah", "--seed", "3"))
+    runs_dir = tmp_path / "runs"
+    proc = subprocess.run([sys.executable, "experiments/sweep.py", "--scripts", "td3", "--env-ids", "cheetah",
+                           "--seeds", "1", "2", "--flags", f"tiny={flags} --save-model", "--runs-dir", str(runs_dir),
+                           "--workers", "2"], cwd=ROOT, env=user_env(), capture_output=True, text=True, timeout=200)
+    assert proc.returncode == 0, proc.stderr
+    assert "sweep: 2/2 runs finished (2 ok, 0 failed), 0 running" in proc.stderr
+    for seed in (1, 2):
+        cell = runs_dir / f"td3__cheetah__periodic__severe__tiny__s{seed}"
+        state, run_dir = sweep.state(cell)
+        assert state == "done" and run_dir.name.startswith(f"cheetah__td3__periodic__severe__tiny__{seed}__")
+    out = tmp_path / "fig"
+    proc = subprocess.run([sys.executable, "experiments/plot.py", str(runs_dir), "--out", str(out)], cwd=ROOT,
+                          env=user_env(), capture_output=True, text=True, timeout=60)
+    assert proc.returncode == 0, proc.stderr
+    figures = json.loads((out / "figures.json").read_text())
+    assert figures["curves_cheetah__periodic__severe.png"]["td3 [tiny]"]["seeds"] == [1, 2]
+    assert "| td3 [tiny] | 2 |" in (out / "results.md").read_text()
+    assert (out / "curves_cheetah__periodic__severe.png").exists()
+    # the saved live parameters (actor and two critics) at hidden 32 on cheetah (17 observations, 6 actions)
+    actor = (17 * 32 + 32) + (32 * 32 + 32) + (32 * 6 + 6)
+    critic = (23 * 32 + 32) + (32 * 32 + 32) + (32 + 1)
+    assert figures["capacity_cheetah__periodic__severe.png"]["td3 [tiny]"]["params"] == actor + 2 * critic
