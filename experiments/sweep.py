@@ -216,7 +216,14 @@ def launch(run, cell_dir, algorithms_dir, threads=None):
     log.write(f"# {time.strftime('%Y-%m-%d %H:%M:%S')} {what}: {shlex.join(cmd)}\n")
     log.flush()
     print(f"sweep: {what} {run.name}", file=sys.stderr, flush=True)
-    return subprocess.Popen(cmd, cwd=ROOT, env=env, stdout=log, stderr=subprocess.STDOUT), log
+    return subprocess.Popen(cmd, cwd=ROOT, env=env, stdout=log, stderr=subprocess.STDOUT,
+                            preexec_fn=ignore_usr2), log
+
+
+def ignore_usr2():
+    """In the run's process before exec (the setting survives exec): Slurm's time-limit signal (USR2) may reach
+    every process of the job, and would kill the script before the job's checkpoint() stops it with SIGINT."""
+    signal.signal(signal.SIGUSR2, signal.SIG_IGN)
 
 
 # Local backend ---------------------------------------------------------------------------------------------------
@@ -292,8 +299,9 @@ class Job:
     """A submitit job running one cell; on pre-emption or time limit it stops its run (a checkpoint at the end of
     the episode), and the requeued job resumes the run from that checkpoint."""
 
-    def __init__(self, run, cell_dir, algorithms_dir, threads):
+    def __init__(self, run, cell_dir, algorithms_dir, threads, grace=270):
         self.run, self.cell_dir, self.algorithms_dir, self.threads = run, Path(cell_dir), algorithms_dir, threads
+        self.grace = grace  # seconds the stopped run may take to reach its episode end and write its checkpoint
         self._proc = None
 
     def __getstate__(self):
@@ -317,10 +325,11 @@ class Job:
         if self._proc is not None and self._proc.poll() is None:
             self._proc.send_signal(signal.SIGINT)
             try:
-                self._proc.wait(timeout=600)
+                self._proc.wait(timeout=self.grace)
             except subprocess.TimeoutExpired:
                 self._proc.kill()  # the last periodic checkpoint stays
-        return submitit.helpers.DelayedSubmission(Job(self.run, self.cell_dir, self.algorithms_dir, self.threads))
+        return submitit.helpers.DelayedSubmission(Job(self.run, self.cell_dir, self.algorithms_dir, self.threads,
+                                                      self.grace))
 
 
 def slurm_parameters(args):
@@ -337,9 +346,10 @@ def slurm_parameters(args):
     return params
 
 
-def jobs(runs, runs_dir, algorithms_dir, threads):
+def jobs(runs, runs_dir, algorithms_dir, threads, grace=270):
     """The job list: one Job per cell that is not done."""
-    return [Job(r, runs_dir / r.name, algorithms_dir, threads) for r in runs if state(runs_dir / r.name)[0] != "done"]
+    return [Job(r, runs_dir / r.name, algorithms_dir, threads, grace) for r in runs
+            if state(runs_dir / r.name)[0] != "done"]
 
 
 def run_submitit(runs, runs_dir, algorithms_dir, args, cluster):
@@ -347,7 +357,7 @@ def run_submitit(runs, runs_dir, algorithms_dir, args, cluster):
     cluster). Returns the number of failed jobs (0 when not waiting)."""
     import submitit
 
-    todo = jobs(runs, runs_dir, algorithms_dir, args.cpus_per_task)
+    todo = jobs(runs, runs_dir, algorithms_dir, args.cpus_per_task, grace=max(30, args.signal_delay - 30))
     print(f"sweep: {len(todo)} jobs to submit, {len(runs) - len(todo)} runs already done", file=sys.stderr)
     if not todo:
         return 0

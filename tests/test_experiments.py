@@ -356,6 +356,35 @@ def test_sweep_reruns_only_the_killed_run_and_resumes_it(fake, tmp_path, backend
     assert "to run: 0 runs" in third.stdout and third.stdout.count("done ") == 4
 
 
+SBATCH = """#!/bin/sh
+cp "$(eval echo \\${$#})" "$SBATCH_COPY"
+echo "Submitted batch job 4242"
+"""
+
+
+@pytest.mark.slow
+def test_slurm_backend_submits_one_array_job_with_the_flags(tmp_path, monkeypatch):
+    bin_dir = tmp_path / "bin"  # a fake Slurm: srun exists, sbatch keeps the script it was given
+    bin_dir.mkdir()
+    (bin_dir / "srun").write_text("#!/bin/sh\n")
+    (bin_dir / "sbatch").write_text(SBATCH)
+    for f in bin_dir.iterdir():
+        f.chmod(0o755)
+    monkeypatch.setenv("PATH", f"{bin_dir}:{os.environ['PATH']}")
+    monkeypatch.setenv("SBATCH_COPY", str(tmp_path / "job.sh"))
+    runs = sweep.expand(grid())
+    fake_run_folder(tmp_path / "runs" / runs[0].name, 1, "ok")  # done: not submitted
+    args = sweep.parse_args(["--backend", "slurm", "--partition", "gpu", "--time", "600", "--gpus", "2",
+                             "--cpus-per-task", "4", "--array-parallelism", "3", "--signal-delay", "120"])
+    assert sweep.run_submitit(runs, tmp_path / "runs", "algos", args, "slurm") == 0
+    script = (tmp_path / "job.sh").read_text()
+    for line in ("#SBATCH --partition=gpu", "#SBATCH --time=600", "#SBATCH --gpus-per-node=2",
+                 "#SBATCH --cpus-per-task=4", f"#SBATCH --array=0-{len(runs) - 2}%3", "#SBATCH --signal=USR2@120",
+                 "#SBATCH --job-name=fast-slow-sf"):
+        assert line in script, line
+    assert len(list((tmp_path / "runs" / "submitit").rglob("*_submitted.pkl"))) == len(runs) - 1
+
+
 @pytest.mark.slow
 def test_a_preempted_job_stops_its_run_for_a_checkpoint_and_the_requeued_job_resumes(fake, tmp_path):
     algos, env, log = fake
@@ -368,6 +397,9 @@ def test_a_preempted_job_stops_its_run_for_a_checkpoint_and_the_requeued_job_res
         thread.start()
         while job._proc is None or not list((tmp_path / "runs" / run.name).glob("*/checkpoint.pt")):
             time.sleep(0.05)
+        job._proc.send_signal(signal.SIGUSR2)  # Slurm's time-limit signal, if it reaches the run, does not kill it
+        time.sleep(0.3)
+        assert job._proc.poll() is None
         requeued = job.checkpoint()  # what submitit calls on the time-limit / pre-emption signal
         thread.join(30)
         assert "status 130" in str(result["error"].value)
@@ -396,9 +428,7 @@ def test_real_tiny_sweep_of_td3_and_its_figures(tmp_path):
         state, run_dir = sweep.state(cell)
         assert state == "done" and run_dir.name.startswith(f"cheetah__td3__periodic__severe__tiny__{seed}__")
     out = tmp_path / "fig"
-    proc = subprocess.run([sys.executable, "experiments/plot.py", str(runs_dir), "--out", str(out)], cwd=ROOT,
-                          env=user_env(), capture_output=True, text=True, timeout=60)
-    assert proc.returncode == 0, proc.stderr
+    assert plot.main([str(runs_dir), "--out", str(out)]) == 0  # in this process: no second start-up
     figures = json.loads((out / "figures.json").read_text())
     assert figures["curves_cheetah__periodic__severe.png"]["td3 [tiny]"]["seeds"] == [1, 2]
     assert "| td3 [tiny] | 2 |" in (out / "results.md").read_text()
