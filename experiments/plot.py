@@ -11,6 +11,7 @@ script, with its flag-set name when that is not the grid's default. For each exp
     k_sweep_{exp}.png     AUC against K, the number of consolidation variables (SF = K 0)
     attention_{exp}.png   cross-attention probability of each variable u_k over training (TB attention/u{k})
     capacity_{exp}.png    AUC against the number of parameters (runs saved with --save-model)
+    samples_{exp}.png     where PPO ran: env samples used in training per method (summary global_step)
 and per env id throughput_{env}.png (SPS per method); results.md holds one table per experiment, figures.json the
 numbers behind every figure.
 """
@@ -284,6 +285,14 @@ def make_figures(runs, out):
             ax.set_title(title(key))
             save(fig, out / f"k_sweep_{name}.png")
             figures[f"k_sweep_{name}.png"] = data
+
+        if any(r["script"].startswith("ppo") for rs in methods.values() for r in rs):
+            data = per_method(methods, lambda r: r["summary"].get("global_step"))
+            fig, ax = plt.subplots(figsize=(6, 4))
+            plot_bars(ax, data, "env samples used in training")
+            ax.set_title(title(key))
+            save(fig, out / f"samples_{name}.png")
+            figures[f"samples_{name}.png"] = data
 
         data = attention(methods)
         if data:

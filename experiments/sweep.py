@@ -235,8 +235,9 @@ def fmt_time(seconds):
 class Progress:
     """Whole-sweep progress: runs done / running / failed, and an ETA from the env steps finished so far."""
 
-    def __init__(self, total_runs, total_steps, skipped, stream=sys.stderr):
-        self.total_runs, self.total_steps, self.skipped, self.stream = total_runs, total_steps, skipped, stream
+    def __init__(self, total_runs, total_steps, skipped, stream=None):
+        self.total_runs, self.total_steps, self.skipped = total_runs, total_steps, skipped
+        self.stream = stream or sys.stderr
         self.done = self.failed = self.steps_done = 0
         self.start = time.time()
 
@@ -427,8 +428,9 @@ def grid_runs(args):
                               severities=args.severities, seeds=args.seeds, flag_sets=flag_sets)))
 
 
-def dry_run(runs, runs_dir, missing, stream=sys.stdout):
+def dry_run(runs, runs_dir, missing, stream=None):
     """Print one line per run (its state and env steps) and the totals; returns the totals dict."""
+    stream = stream or sys.stdout
     counts = {"new": 0, "rerun": 0, "resume": 0, "done": 0}
     for run in runs:
         what = state(runs_dir / run.name)[0]

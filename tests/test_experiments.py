@@ -150,6 +150,19 @@ def test_every_paper_grid_loads():
         assert sweep.load_grid(path), path
 
 
+def test_bad_input_exits_2_before_any_work(tmp_path, capsys):
+    base = ["--env-ids", "cheetah", "--seeds", "1", "--runs-dir", str(tmp_path / "runs")]
+    assert sweep.main(["--scripts", "td3", "not_yet", *base, "--algorithms-dir", str(ROOT / "algorithms")]) == 2
+    assert "error: scripts not found" in capsys.readouterr().err and not (tmp_path / "runs").exists()
+    assert sweep.main(["--scripts", "not_yet", *base, "--dry-run"]) == 0
+    assert "(script missing)" in capsys.readouterr().out
+    assert sweep.main(["--scripts", "td3", *base, "--drifts", "sine"]) == 2
+    assert sweep.main([str(PAPER / "fig1_humanoid.toml"), "--scripts", "td3"]) == 2
+    assert sweep.main(["--scripts", "td3", *base, "--workers", "0"]) == 2
+    assert plot.main([str(tmp_path / "nothing")]) == 2
+    assert "error:" in capsys.readouterr().err and not (tmp_path / "runs").exists()
+
+
 def test_slurm_job_list_and_parameters(tmp_path):
     args = sweep.parse_args(["--backend", "slurm", "--partition", "gpu", "--time", "600", "--gpus", "2",
                              "--cpus-per-task", "4", "--array-parallelism", "10", "--signal-delay", "120"])
@@ -233,6 +246,7 @@ def test_plot_writes_every_figure_with_the_right_curves_and_seeds(tmp_path, monk
         fake_cell(runs_dir, "sf_sc", "cheetah", seed, [0.0, 1.0, 1.0], flag_set="k3",
                   args={"num_consolidation_variables": 3})
         fake_cell(runs_dir, "sf", "cheetah", seed, [0.0, 0.0, 1.0])
+        fake_cell(runs_dir, "ppo", "cheetah", seed, [0.0, 0.0, 0.0])
         fake_cell(runs_dir, "dqn_sf", "fourrooms", seed, [0.0, 1.0], args={"steps_per_task": 100},
                   extra={"steps_to_threshold_length": [50, None if seed == 1 else 30]})
     fake_cell(runs_dir, "td3", "cheetah", 3, [9.0, 9.0, 9.0], status="failed")  # left out: not finished
@@ -241,16 +255,16 @@ def test_plot_writes_every_figure_with_the_right_curves_and_seeds(tmp_path, monk
     monkeypatch.setattr(plot, "param_count", lambda r: 15 if r["script"] == "sf" else None)
 
     runs = plot.load_runs(runs_dir)
-    assert len(runs) == 11
+    assert len(runs) == 13
     figures = plot.make_figures(runs, tmp_path / "out")
     exp = "cheetah__periodic__severe"
-    expected = {f"{kind}_{exp}.png" for kind in ("curves", "auc", "k_sweep", "attention", "capacity")}
+    expected = {f"{kind}_{exp}.png" for kind in ("curves", "auc", "k_sweep", "attention", "capacity", "samples")}
     expected |= {"curves_fourrooms__periodic__severe.png", "auc_fourrooms__periodic__severe.png",
                  "steps_fourrooms__periodic__severe.png", "throughput_cheetah.png", "throughput_fourrooms.png"}
     assert set(figures) == expected
     assert all((tmp_path / "out" / f).stat().st_size > 1000 for f in expected)
     curves = figures[f"curves_{exp}.png"]
-    assert set(curves) == {"td3", "sf_sc", "sf_sc [k3]", "sf"}  # the failed seed 3 is not a curve
+    assert set(curves) == {"td3", "sf_sc", "sf_sc [k3]", "sf", "ppo"}  # the failed seed 3 is not a curve
     assert curves["td3"]["seeds"] == [1, 2] and curves["td3"]["mean"] == [0.0, 2.0, 3.0]
     assert curves["td3"]["x"] == [0.0, 100.0, 200.0]
     assert curves["td3"]["low"][1] == 1.0 and curves["td3"]["high"][1] == 3.0
@@ -267,6 +281,7 @@ def test_plot_writes_every_figure_with_the_right_curves_and_seeds(tmp_path, monk
     steps = figures["steps_fourrooms__periodic__severe.png"]["dqn_sf"]
     assert steps["mean"] == [50.0, 65.0] and steps["seeds"] == 2  # a segment never solved counts its 100 steps
     assert figures["throughput_cheetah.png"]["td3"]["values"] == [100.0, 200.0]
+    assert figures[f"samples_{exp}.png"]["ppo"]["values"] == [200, 200]
     table = (tmp_path / "out" / "results.md").read_text()
     assert "| td3 | 2 | 3.0 [2.0, 4.0] | 350.0 [200.0, 500.0] | - | 150.0 [100.0, 200.0] |" in table
     assert "| dqn_sf | 2 | 1.0 [1.0, 1.0] | 50.0 [50.0, 50.0] | 115 [80, 150] |" in table
@@ -409,6 +424,30 @@ def test_a_preempted_job_stops_its_run_for_a_checkpoint_and_the_requeued_job_res
         assert calls(log)[-1][1] == "--resume" and sweep.state(job.cell_dir)[0] == "done"
     finally:
         del os.environ["FAKE_LOG"], os.environ["FAKE_SLEEP"]
+
+
+@pytest.mark.slow
+def test_ctrl_c_stops_the_sweep_and_its_runs_with_checkpoints_and_a_rerun_resumes_them(fake, tmp_path):
+    algos, env, log = fake
+    runs_dir = tmp_path / "runs"
+    proc = subprocess.Popen(sweep_cmd(algos, runs_dir, "--workers", "2"), cwd=ROOT, env={**env, "FAKE_SLEEP": "300"},
+                            stderr=subprocess.PIPE, text=True, start_new_session=True)
+    while len(list(runs_dir.glob("*/*/checkpoint.pt"))) < 2:
+        time.sleep(0.05)
+    os.killpg(proc.pid, signal.SIGINT)  # a terminal's Ctrl-C: the sweep and its runs
+    assert proc.wait(30) == 130
+    assert "interrupted; run the same command again to resume" in proc.stderr.read()
+    cells = sweep.expand(dict(scripts=["fake_a", "fake_b"], env_ids=["cheetah"], seeds=[1, 2],
+                              flag_sets={"tiny": ()}))
+    states = sorted(sweep.state(runs_dir / r.name)[0] for r in cells)
+    assert states == ["new", "new", "resume", "resume"]  # two ran and checkpointed; two never started
+    started = [sweep.state(runs_dir / r.name)[1] for r in cells if sweep.state(runs_dir / r.name)[0] == "resume"]
+    assert [sweep.read_summary(d)["status"] for d in started] == ["interrupted"] * 2  # stopped by their Ctrl-C
+    log.unlink()
+    again = subprocess.run(sweep_cmd(algos, runs_dir, "--workers", "2"), cwd=ROOT, env=env, capture_output=True,
+                           text=True, timeout=60)
+    assert again.returncode == 0, again.stderr
+    assert sorted(c[1] for c in calls(log)) == ["--resume", "--resume", "--seed", "--seed"]
 
 
 @pytest.mark.slow
