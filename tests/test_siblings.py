@@ -21,6 +21,10 @@ EDITABLE = {  # (base, sibling): the base lines (by a piece of their text) that 
     ("sf.py", "sf_ewc.py"): ("def update_sf(", "= update_sf(", 64),
     ("dqn.py", "dqn_ewc.py"): ("def update_q(", "= update_q(", 64),
     ("dqn_sf.py", "dqn_sf_ewc.py"): ("def update_sf(", "= update_sf(", 64),
+    ("td3.py", "td3_plast.py"): (60,),  # no base line edited; InjectedHead and inject(): ~25 lines
+    ("dqn.py", "dqn_plast.py"): (60,),
+    ("td3.py", "td3_cbp.py"): (64,),  # the ContinualBackprop class: ~36 lines; no base line edited
+    ("dqn.py", "dqn_cbp.py"): (64,),
 }
 
 
@@ -51,6 +55,8 @@ def test_sc_script_is_its_base_plus_the_method(base, method):
     assert len(removed) + len(added) <= limit, f"diff {base} {method}: {len(removed) + len(added)} lines"
     added_text = "\n".join(text for _, text in added)
     marks = ("class EWC:", "penalty.backward()") if "_ewc" in method else ("Consolidation(", "consolidation.step()")
+    marks = ("class InjectedHead(", "inject(networks)") if "_plast" in method else marks
+    marks = ("class ContinualBackprop:", "cbp.step(") if "_cbp" in method else marks
     assert all(mark in added_text for mark in marks)  # the method is what it shows
 
     outside, _ = diff(base, method, docstring_end(base), docstring_end(method))
