@@ -1,0 +1,604 @@
+"""TD3 + plasticity injection of the last layer (the paper's "TD3 + P-last") on a drifting DeepMind Control body.
+
+Plasticity injection (Nikishin et al. 2023; paper Appendix "Plasticity Injection Model"; docs/plasticity_injection.md)
+of the last layer of both critics and the actor, and of their target networks, halfway through training (InjectedHead,
+inject()): all outputs are unchanged, then only theta1' and the trunks learn. Everything else is td3.py:
+
+Twin Delayed DDPG (Fujimoto et al. 2018): twin critics, clipped double-Q target (min over the target critics),
+target policy smoothing, delayed actor and target updates; plus the n-step returns of the paper's base agent
+(Yarats et al. 2021). Paper Section 5 and Appendix "Experimental details: MuJoCo" (tables "MuJoCo Environment
+Specific Parameters", "Simple SF with Synaptic Consolidation Hyperparameters"); details in docs/continuous.md.
+
+    python algorithms/td3_plast.py --env-id humanoid --drift ou
+    python algorithms/td3_plast.py --env-id cheetah --hidden-dim 256 --batch-size 256 --total-timesteps 50000  # CPU
+    python algorithms/td3_plast.py --resume runs/<run folder>  # continue an interrupted run from its checkpoint
+"""
+import copy
+import dataclasses
+import importlib.util
+import json
+import math
+import os
+import random
+import signal
+import sys
+import time
+from collections import deque
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Literal, Optional
+
+import numpy as np
+import torch
+import torch.nn as nn
+import torch.nn.functional as F
+import torch.optim as optim
+import tyro
+from torch.utils.tensorboard import SummaryWriter
+
+sys.path.append(str(Path(__file__).resolve().parent.parent))
+import envs  # noqa: E402
+
+
+@dataclass
+class Args:
+    exp_name: str = os.path.basename(__file__)[: -len(".py")]
+    """the name of this experiment"""
+    seed: int = 1
+    """seed of the experiment (torch, numpy, random, the env's drift; eval env: seed + 100)"""
+    torch_deterministic: bool = True
+    """if toggled, deterministic torch algorithms (`torch.use_deterministic_algorithms`, cudnn, cuBLAS workspace)"""
+    cuda: bool = True
+    """if toggled, cuda will be enabled when available"""
+    track: bool = False
+    """if toggled, this experiment will be tracked with Weights and Biases (needs `pip install wandb`)"""
+    wandb_project_name: str = "fast-slow-sf"
+    """the wandb's project name"""
+    wandb_entity: Optional[str] = None
+    """the entity (team) of wandb's project"""
+    save_model: bool = False
+    """whether to save the live parameters into `{runs_dir}/{run_name}/{exp_name}.pt` at the end"""
+    runs_dir: str = "runs"
+    """folder that receives `{run_name}/` (TensorBoard events, summary.json, checkpoint, saved model)"""
+    progress: bool = True
+    """print a progress line to stderr about every 10 seconds"""
+    checkpoint_frequency: int = 50_000
+    """env steps between checkpoints (written at the first episode end after each multiple; 0: none)"""
+    resume: Optional[str] = None
+    """a run folder to continue from its checkpoint.pt, with that run's saved arguments"""
+
+    # Environment (paper Appendix "Environments: Continuous Control in MuJoCo"; docs/envs.md)
+    env_id: str = "humanoid"
+    """cheetah, walker, quadruped, humanoid, or any dm_control `domain-task`"""
+    drift: Literal["periodic", "nonperiodic", "ou", "none"] = "periodic"
+    """drift process of the mass scale"""
+    severity: Literal["mild", "moderate", "severe"] = "severe"
+    """drift amplitude: 25 / 50 / 100 % of a_max"""
+    a_max: float = 0.8
+    """maximum relative mass change: the mass scale lies in [1 - severity * a_max, 1 + severity * a_max]"""
+    drift_period: Optional[int] = None
+    """period P (env steps) of the periodic / non-periodic drift; None = the env's default (250,000)"""
+    episodes_per_change: int = 10
+    """episodes between two changes of the mass scale"""
+
+    # Algorithm (paper tables "MuJoCo Environment Specific Parameters", "Simple SF with SC Hyperparameters")
+    total_timesteps: Optional[int] = None
+    """total env steps; None = the paper budget for the body (2M; humanoid 3M)"""
+    learning_rate: float = 1e-4
+    """Adam learning rate of the actor and the critics"""
+    buffer_size: int = int(1e6)
+    """replay memory size (transitions)"""
+    gamma: float = 0.99
+    """discount factor"""
+    tau: float = 0.01
+    """target smoothing coefficient"""
+    batch_size: int = 1024
+    """minibatch size sampled from the replay memory"""
+    hidden_dim: int = 1024
+    """width of every hidden layer (actor and critics)"""
+    n_step: int = 3
+    """n of the n-step returns (built at sampling time; never across an episode end)"""
+    learning_starts: int = 5000
+    """env steps of uniformly random actions before learning starts"""
+    train_frequency: int = 2
+    """env steps between gradient updates"""
+    policy_frequency: int = 2
+    """critic updates per actor (and target) update, TD3's delay (CleanRL's counts env steps; this counts updates)"""
+    exploration_noise: float = 0.2
+    """std of the Gaussian exploration noise"""
+    policy_noise: float = 0.2
+    """std of the target policy smoothing noise"""
+    noise_clip: float = 0.3
+    """clip of the target policy smoothing noise"""
+
+    # Evaluation
+    eval_frequency: int = 10_000
+    """env steps between evaluations (and one at the end)"""
+    eval_episodes: int = 10
+    """deterministic episodes per evaluation, under the training env's current drift"""
+
+    # Plasticity injection (paper Appendix "Plasticity Injection Model"; docs/plasticity_injection.md)
+    injection_fraction: float = 0.5
+    """the last layers are injected at the end of env step int(injection_fraction * total_timesteps) (paper: 0.5)"""
+    inject_actor: bool = True
+    """if toggled, the actor's last layer is injected as well as the critics' (the authors' code: the critics only)"""
+
+
+def paper_budget(env_id):
+    return 3_000_000 if envs.BODIES.get(env_id, env_id).split("-")[0] == "humanoid" else 2_000_000
+
+
+def validate(args):
+    """Refuse bad input before any work (ValueError saying what is wrong)."""
+    envs.check_env_id(args.env_id)
+    if args.env_id == envs.FOURROOMS:
+        raise ValueError("this script is for the DeepMind Control bodies; four rooms has discrete actions")
+    positive = ["total_timesteps", "buffer_size", "batch_size", "hidden_dim", "n_step", "train_frequency",
+                "policy_frequency", "eval_frequency", "eval_episodes", "learning_rate", "tau", "episodes_per_change"]
+    positive += ["drift_period"] if args.drift_period is not None else []
+    if not 0 <= args.injection_fraction <= 1:
+        raise ValueError(f"--injection-fraction must be in [0, 1], got {args.injection_fraction}")
+    for name in positive:
+        if not getattr(args, name) > 0:
+            raise ValueError(f"--{name.replace('_', '-')} must be > 0, got {getattr(args, name)}")
+    for name in ["learning_starts", "exploration_noise", "policy_noise", "noise_clip", "checkpoint_frequency"]:
+        if not getattr(args, name) >= 0:
+            raise ValueError(f"--{name.replace('_', '-')} must be >= 0, got {getattr(args, name)}")
+    if not args.learning_starts < args.total_timesteps:
+        raise ValueError(f"--learning-starts ({args.learning_starts}) must be < --total-timesteps "
+                         f"({args.total_timesteps})")
+    if args.batch_size > args.buffer_size:
+        raise ValueError(f"--batch-size ({args.batch_size}) must be <= --buffer-size ({args.buffer_size})")
+    if not (0 <= args.gamma <= 1 and args.tau <= 1 and 0 <= args.a_max < 1):
+        raise ValueError("need 0 <= gamma <= 1, 0 < tau <= 1 and 0 <= a_max < 1")
+    if args.track and importlib.util.find_spec("wandb") is None:
+        raise ValueError("--track needs Weights and Biases: pip install wandb")
+
+
+def fail(message):
+    """Bad input: one line and exit status 2, before any work (no run folder, no traceback)."""
+    print(f"error: {message}", file=sys.stderr)
+    sys.exit(2)
+
+
+class ReplayBuffer:
+    """Transitions in numpy ring arrays. n-step returns are built at sampling time from consecutive entries
+    of one episode: a terminal stops the sum with no bootstrap; a truncation (or the newest entry) stops it
+    and bootstraps from that entry's stored next_obs; the discount is gamma^k for the k steps actually used."""
+
+    ARRAYS = ("obs", "next_obs", "actions", "rewards", "terminated", "ends")
+
+    def __init__(self, size, obs_dim, act_dim, n_step, gamma, seed):
+        self.obs, self.next_obs = np.zeros((size, obs_dim), np.float32), np.zeros((size, obs_dim), np.float32)
+        self.actions, self.rewards = np.zeros((size, act_dim), np.float32), np.zeros(size, np.float32)
+        self.terminated, self.ends = np.zeros(size, bool), np.zeros(size, bool)  # ends: terminated or truncated
+        self.size, self.n_step, self.gamma, self.rng = size, n_step, gamma, np.random.default_rng(seed)
+        self.pos, self.full = 0, False
+
+    def __len__(self):
+        return self.size if self.full else self.pos
+
+    def add(self, obs, next_obs, action, reward, terminated, truncated):
+        i = self.pos
+        self.obs[i], self.next_obs[i], self.actions[i], self.rewards[i] = obs, next_obs, action, reward
+        self.terminated[i], self.ends[i] = terminated, terminated or truncated
+        self.pos, self.full = (i + 1) % self.size, self.full or i + 1 == self.size
+
+    def sample(self, batch_size):
+        idx = self.rng.integers(0, len(self), batch_size)
+        newest = (self.pos - 1) % self.size
+        returns, discounts = np.zeros(batch_size, np.float32), np.ones(batch_size, np.float32)
+        last, alive, bootstrap = idx.copy(), np.ones(batch_size, bool), np.ones(batch_size, bool)
+        for k in range(self.n_step):
+            j = (idx + k) % self.size
+            returns += alive * discounts * self.rewards[j]  # discounts = gamma^k while alive
+            last = np.where(alive, j, last)
+            bootstrap &= ~(alive & self.terminated[j])
+            discounts = np.where(alive, discounts * self.gamma, discounts)
+            alive &= ~self.ends[j] & (j != newest)  # never read past an episode end or the write head
+        return dict(obs=self.obs[idx], actions=self.actions[idx], returns=returns, next_obs=self.next_obs[last],
+                    discounts=discounts * bootstrap, rewards=self.rewards[idx], next_obs_1=self.next_obs[idx])
+
+    def state_dict(self):
+        """The filled part of the arrays (as tensors: torch.save writes them without a copy) and the sampler."""
+        n = len(self)
+        arrays = {name: torch.from_numpy(getattr(self, name)[:n]) for name in self.ARRAYS}
+        return {**arrays, "pos": self.pos, "full": self.full, "rng": self.rng.bit_generator.state}
+
+    def load_state_dict(self, state):
+        for name in self.ARRAYS:
+            getattr(self, name)[: len(state[name])] = state[name].numpy()
+        self.pos, self.full, self.rng.bit_generator.state = state["pos"], state["full"], state["rng"]
+
+class InjectedHead(nn.Module):
+    """sg(h_theta(x)) + h_theta1'(x) - sg(h_theta2'(x)): theta (the old last layer) and theta2' = theta1' frozen."""
+
+    def __init__(self, theta, theta1=None):
+        super().__init__()
+        self.theta = theta.requires_grad_(False)
+        if theta1 is None:  # a fresh draw of nn.Linear's default init, the base networks' init
+            theta1 = nn.Linear(theta.in_features, theta.out_features, device=theta.weight.device)
+        self.theta1 = copy.deepcopy(theta1).requires_grad_(True)
+        self.theta2 = copy.deepcopy(theta1).requires_grad_(False)
+
+    def forward(self, x):
+        with torch.no_grad():  # sg: no gradient into theta, theta2' or, through them, the trunk
+            old, theta2 = self.theta(x), self.theta2(x)
+        return old + (self.theta1(x) - theta2)  # theta1' - theta2' is exactly 0 at the injection
+
+
+def inject(networks):
+    """Inject the last nn.Linear of each (net, its target net: same theta1', optimizer); returns the online heads."""
+    heads = []
+    for net, target, optimizer in networks:
+        name = [name for name, module in net.named_modules() if isinstance(module, nn.Linear)][-1]
+        parent, _, child = name.rpartition(".")
+        heads.append(head := InjectedHead(net.get_submodule(name)))
+        net.get_submodule(parent).register_module(child, head)
+        target.get_submodule(parent).register_module(child, InjectedHead(target.get_submodule(name), head.theta1))
+        optimizer.add_param_group({"params": list(head.theta1.parameters())})  # Adam skips theta, theta2' (no grad)
+    return heads
+
+
+class QNetwork(nn.Module):
+    def __init__(self, obs_dim, act_dim, hidden_dim):
+        super().__init__()
+        self.net = nn.Sequential(nn.Linear(obs_dim + act_dim, hidden_dim), nn.ReLU(),
+                                 nn.Linear(hidden_dim, hidden_dim), nn.ReLU(), nn.Linear(hidden_dim, 1))
+
+    def forward(self, x, a):
+        return self.net(torch.cat([x, a], 1)).squeeze(-1)
+
+
+class Actor(nn.Module):
+    """Deterministic policy in [-1, 1] (the bodies' action space)."""
+
+    def __init__(self, in_dim, act_dim, hidden_dim):
+        super().__init__()
+        self.net = nn.Sequential(nn.Linear(in_dim, hidden_dim), nn.ReLU(), nn.Linear(hidden_dim, hidden_dim),
+                                 nn.ReLU(), nn.Linear(hidden_dim, act_dim), nn.Tanh())
+
+    def forward(self, x):
+        return self.net(x)
+
+
+def td_target(data, target_actor, qf1_target, qf2_target, policy_noise, noise_clip):
+    """TD3's clipped double-Q target with target policy smoothing, on the n-step return:
+    y = R^(k) + gamma^k min_i Q'_i(s_{t+k}, clip(pi'(s_{t+k}) + clip(eps, -c, c), -1, 1)),  eps ~ N(0, sigma^2)."""
+    with torch.no_grad():
+        clipped_noise = (torch.randn_like(data["actions"]) * policy_noise).clamp(-noise_clip, noise_clip)
+        next_actions = (target_actor(data["next_obs"]) + clipped_noise).clamp(-1.0, 1.0)
+        qf1_next_target = qf1_target(data["next_obs"], next_actions)
+        qf2_next_target = qf2_target(data["next_obs"], next_actions)
+        min_qf_next_target = torch.min(qf1_next_target, qf2_next_target)
+        return data["returns"] + data["discounts"] * min_qf_next_target
+
+
+def update_critics(data, next_q_value, qf1, qf2, q_optimizer):
+    """One Adam step on the critics' TD losses 0.5 (y - Q_i(s, a))^2 (paper Eq. 6, with Q in place of psi^T w)."""
+    qf1_a_values = qf1(data["obs"], data["actions"])
+    qf2_a_values = qf2(data["obs"], data["actions"])
+    qf1_loss = 0.5 * F.mse_loss(qf1_a_values, next_q_value)
+    qf2_loss = 0.5 * F.mse_loss(qf2_a_values, next_q_value)
+    qf_loss = qf1_loss + qf2_loss
+
+    q_optimizer.zero_grad()
+    qf_loss.backward()
+    q_optimizer.step()
+    return qf1_a_values.detach(), qf1_loss.detach(), qf2_loss.detach()
+
+
+def update_actor(data, actor, qf1, actor_optimizer):
+    """One Adam step of the actor on -Q_1(s, pi(s)) (the critics' gradients are cleared before their next step)."""
+    actor_loss = -qf1(data["obs"], actor(data["obs"])).mean()
+    actor_optimizer.zero_grad()
+    actor_loss.backward()
+    actor_optimizer.step()
+    return actor_loss.detach()
+
+
+def soft_update(net, target, tau):
+    with torch.no_grad():
+        for p, tp in zip(net.parameters(), target.parameters()):
+            tp.lerp_(p, tau)
+
+
+def evaluate(policy, eval_env, episodes):
+    """Mean return of `episodes` deterministic episodes (the eval env is held at the training drift)."""
+    returns = []
+    for _ in range(episodes):
+        obs, _ = eval_env.reset()
+        done, episode_return = False, 0.0
+        while not done:
+            obs, reward, terminated, truncated, _ = eval_env.step(policy(obs))
+            done, episode_return = terminated or truncated, episode_return + reward
+        returns.append(episode_return)
+    return float(np.mean(returns))
+
+
+def write_summary(path, summary):
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps(summary, indent=2, default=str))
+
+
+def save_checkpoint(path, state):
+    """torch.save to a temporary file, then an atomic rename: a crash mid-write keeps the previous checkpoint."""
+    tmp = path.with_name(path.name + ".tmp")
+    torch.save(state, tmp)
+    os.replace(tmp, path)
+
+
+def hms(seconds):
+    seconds = int(seconds)
+    return f"{seconds // 3600}:{seconds % 3600 // 60:02d}:{seconds % 60:02d}"
+
+
+class Progress:
+    """A progress line about every 10 s. Its rate (and the ETA) is measured over the last few minutes of the
+    current phase only: the random-action phase before learning starts runs many times faster than training."""
+
+    def __init__(self, total, learning_starts, step=0, interval=10.0):
+        self.total, self.learning_starts, self.interval, self.last = total, learning_starts, interval, time.time()
+        self.marks = deque([(self.last, step)], maxlen=30)  # (time, step), one per line: ~5 minutes
+
+    def line(self, step, last_return, now):
+        learning = step > self.learning_starts
+        if self.marks and (self.marks[0][1] > self.learning_starts) != learning:
+            self.marks.clear()  # a new phase: its rate starts from here
+        self.marks.append((now, step))
+        (t0, s0), episode = self.marks[0], "-" if last_return is None else f"{last_return:.1f}"
+        rate = (step - s0) / (now - t0) if now > t0 else None
+        if rate is None or rate <= 0:
+            sps, eta = "-", "ETA -"
+        elif learning:
+            sps, eta = f"{rate:.0f}", f"ETA {hms((self.total - step) / rate)}"
+        else:
+            sps, eta = f"{rate:.0f}", f"learning starts in {hms((self.learning_starts - step) / rate)}"
+        return (f"{step}/{self.total} ({100 * step / self.total:.1f}%) SPS {sps} {eta} "
+                f"last episodic return {episode}")
+
+    def __call__(self, step, last_return):
+        now = time.time()
+        if now - self.last >= self.interval:
+            self.last = now
+            print(self.line(step, last_return, now), file=sys.stderr, flush=True)
+
+
+if __name__ == "__main__":
+    args = tyro.cli(Args)
+    checkpoint = None
+    if args.resume is not None:  # continue that run with its own arguments
+        run_dir = Path(args.resume)
+        finished = run_dir / "summary.json"
+        if finished.is_file() and json.loads(finished.read_text())["status"] == "ok":
+            fail(f"--resume {args.resume}: that run has already finished")
+        if not (run_dir / "checkpoint.pt").is_file():
+            fail(f"--resume {args.resume}: no checkpoint.pt in that folder")
+        checkpoint = torch.load(run_dir / "checkpoint.pt", weights_only=False)
+        args = Args(**{**checkpoint["args"], "progress": args.progress, "resume": args.resume})
+    if args.total_timesteps is None:
+        args.total_timesteps = paper_budget(args.env_id)
+    try:
+        validate(args)
+    except ValueError as e:
+        fail(e)
+    if checkpoint:
+        run_name, run_dir = checkpoint["run_name"], Path(args.resume)
+    else:
+        run_name = f"{args.env_id}__{args.exp_name}__{args.seed}__{int(time.time())}"
+        run_dir = Path(args.runs_dir) / run_name
+    if args.track:
+        import wandb
+
+        wandb.init(project=args.wandb_project_name, entity=args.wandb_entity, sync_tensorboard=True,
+                   config=vars(args), name=run_name, id=run_name, resume="allow", save_code=True)
+    # a resumed run drops what the interrupted one logged after its checkpoint
+    writer = SummaryWriter(str(run_dir), purge_step=checkpoint["loop"]["global_step"] + 1 if checkpoint else None)
+    if not checkpoint:
+        writer.add_text("hyperparameters", "|param|value|\n|-|-|\n%s" % (
+            "\n".join([f"|{key}|{value}|" for key, value in vars(args).items()])))
+
+    random.seed(args.seed)
+    np.random.seed(args.seed)
+    torch.manual_seed(args.seed)
+    if args.torch_deterministic:
+        os.environ.setdefault("CUBLAS_WORKSPACE_CONFIG", ":4096:8")  # cuBLAS reproducibility; before CUDA starts
+    torch.backends.cudnn.deterministic = args.torch_deterministic
+    torch.use_deterministic_algorithms(args.torch_deterministic)
+    device = torch.device("cuda" if torch.cuda.is_available() and args.cuda else "cpu")
+
+    eval_steps, eval_returns, losses, status, error, env, eval_env = [], [], {}, "ok", None, None, None
+    global_step, n_updates, actor_loss, eval_time, last_return, start_step = 0, 0, None, 0.0, None, 0
+    start_time, stop_requested = time.time(), False
+
+    def request_stop(signum, frame):
+        global stop_requested
+        stop_requested = True
+        signal.signal(signal.SIGINT, signal.default_int_handler)  # a second Ctrl-C stops at once
+        print("\nstopping at the end of this episode (Ctrl-C again to stop now)", file=sys.stderr, flush=True)
+
+    signal.signal(signal.SIGINT, request_stop)
+    try:
+        env_kwargs = dict(a_max=args.a_max, episodes_per_change=args.episodes_per_change)
+        if args.drift_period is not None:
+            env_kwargs["period"] = args.drift_period
+        env = envs.make_env(args.env_id, args.drift, args.severity, args.seed, **env_kwargs)
+        eval_env = envs.make_env(args.env_id, args.drift, args.severity, args.seed + 100, **env_kwargs)
+        env.action_space.seed(args.seed)
+        obs_dim, act_dim = env.observation_space.shape[0], env.action_space.shape[0]
+
+        actor = Actor(obs_dim, act_dim, args.hidden_dim).to(device)
+        qf1 = QNetwork(obs_dim, act_dim, args.hidden_dim).to(device)
+        qf2 = QNetwork(obs_dim, act_dim, args.hidden_dim).to(device)
+        target_actor, qf1_target, qf2_target = copy.deepcopy(actor), copy.deepcopy(qf1), copy.deepcopy(qf2)
+        q_optimizer = optim.Adam(list(qf1.parameters()) + list(qf2.parameters()), lr=args.learning_rate)
+        actor_optimizer = optim.Adam(list(actor.parameters()), lr=args.learning_rate)
+        rb = ReplayBuffer(args.buffer_size, obs_dim, act_dim, args.n_step, args.gamma, args.seed)
+        stateful = dict(actor=actor, qf1=qf1, qf2=qf2, target_actor=target_actor, qf1_target=qf1_target,
+                        qf2_target=qf2_target, q_optimizer=q_optimizer, actor_optimizer=actor_optimizer, rb=rb)
+        injected, injection_step = False, int(args.injection_fraction * args.total_timesteps)
+        networks = [(qf1, qf1_target, q_optimizer), (qf2, qf2_target, q_optimizer)]
+        networks += [(actor, target_actor, actor_optimizer)] if args.inject_actor else []
+
+        def policy(obs):
+            with torch.no_grad():
+                return actor(torch.as_tensor(obs, device=device)[None]).cpu().numpy()[0]
+
+        sizes = [f"hidden {args.hidden_dim}", f"batch {args.batch_size}"]
+        print(f"{args.exp_name}: {args.env_id}, drift {args.drift} ({args.severity}), seed {args.seed}, "
+              f"device {device}, {', '.join(sizes)}, {args.total_timesteps} steps; run folder {run_dir}",
+              file=sys.stderr, flush=True)
+        if device.type == "cpu" and max(args.hidden_dim, args.batch_size) >= 1024:  # the paper's sizes
+            x, a, tic = torch.ones(args.batch_size, obs_dim), torch.ones(args.batch_size, act_dim), time.time()
+            for _ in range(3):
+                qf1(x, a).sum().backward()
+            qf1.zero_grad()  # ~1.5 such timed passes an update (measured: humanoid, 2-core CPU)
+            updates = (args.total_timesteps - args.learning_starts) / args.train_frequency
+            estimate = (time.time() - tic) / 3 * 1.5 * updates
+            print(f"warning: paper-scale networks on the CPU: roughly {hms(estimate)} for {args.total_timesteps} "
+                  f"steps; for a CPU run try --hidden-dim 256 --batch-size 256 --total-timesteps 50000",
+                  file=sys.stderr)
+
+        if checkpoint:  # everything as it was at the end of the checkpoint's step; the env resets from there
+            if checkpoint["loop"]["injected"]:  # the injected structure first: the state dicts below fill it
+                injected = bool(inject(networks))
+            for name, obj in stateful.items():
+                obj.load_state_dict(checkpoint[name])
+            env.unwrapped.load_state_dict(checkpoint["env"])
+            eval_env.unwrapped.load_state_dict(checkpoint["eval_env"])
+            (start_step, n_updates, actor_loss, last_return, eval_steps, eval_returns, losses, eval_time,
+             elapsed) = (checkpoint["loop"][k] for k in ("global_step", "n_updates", "actor_loss", "last_return",
+                                                         "eval_steps", "eval_returns", "losses", "eval_time",
+                                                         "elapsed"))
+            start_time, rng = time.time() - elapsed, checkpoint["rng"]
+            random.setstate(rng["python"])
+            np.random.set_state(rng["numpy"])
+            torch.set_rng_state(rng["torch"])
+            if rng["cuda"] is not None:
+                torch.cuda.set_rng_state_all(rng["cuda"])
+            obs, info = env.reset()
+        else:
+            obs, info = env.reset(seed=args.seed)
+            eval_env.reset(seed=args.seed + 100)
+        every = args.checkpoint_frequency or math.inf  # a checkpoint at the first episode end after each multiple
+        next_checkpoint = (start_step // every + 1) * every
+        episode_return, episode_length, checkpoint_due = 0.0, 0, False
+        progress = Progress(args.total_timesteps, args.learning_starts, start_step)
+        for global_step in range(start_step + 1, args.total_timesteps + 1):
+            # ALGO LOGIC: put action logic here
+            if global_step <= args.learning_starts:
+                action = env.action_space.sample()
+            else:
+                with torch.no_grad():
+                    action = actor(torch.as_tensor(obs, device=device)[None])[0]
+                    action += torch.normal(0.0, args.exploration_noise, size=action.shape, device=device)
+                    action = action.clamp(-1.0, 1.0).cpu().numpy()
+
+            next_obs, reward, terminated, truncated, info = env.step(action)
+            rb.add(obs, next_obs, action, reward, terminated, truncated)
+            obs, episode_return, episode_length = next_obs, episode_return + reward, episode_length + 1
+            if terminated or truncated:
+                if not args.progress:
+                    print(f"global_step={global_step}, episodic_return={episode_return:.1f}")
+                writer.add_scalar("charts/episodic_return", episode_return, global_step)
+                writer.add_scalar("charts/episodic_length", episode_length, global_step)
+                writer.add_scalar("drift/value", info["drift"], global_step)
+                last_return, episode_return, episode_length = episode_return, 0.0, 0
+                checkpoint_due = stop_requested or global_step >= next_checkpoint
+                if checkpoint_due:
+                    env_state = env.unwrapped.state_dict()  # before the reset: a resumed run resets from here
+                obs, info = env.reset()
+            elif global_step % 100 == 0:
+                writer.add_scalar("drift/value", info["drift"], global_step)
+
+            # ALGO LOGIC: training.
+            if global_step > args.learning_starts and global_step % args.train_frequency == 0:
+                data = {k: torch.as_tensor(v, device=device) for k, v in rb.sample(args.batch_size).items()}
+                n_updates += 1
+                next_q_value = td_target(data, target_actor, qf1_target, qf2_target, args.policy_noise, args.noise_clip)
+                qf1_a_values, qf1_loss, qf2_loss = update_critics(data, next_q_value, qf1, qf2, q_optimizer)
+
+                if n_updates % args.policy_frequency == 0:
+                    actor_loss = update_actor(data, actor, qf1, actor_optimizer)
+                    soft_update(actor, target_actor, args.tau)
+                    soft_update(qf1, qf1_target, args.tau)
+                    soft_update(qf2, qf2_target, args.tau)
+
+                if n_updates % 100 == 0:
+                    logged = {"losses/qf1_values": qf1_a_values.mean(), "losses/qf1_loss": qf1_loss,
+                              "losses/qf2_loss": qf2_loss, "losses/qf_loss": (qf1_loss + qf2_loss) / 2.0}
+                    logged["plast/injected"] = torch.tensor(float(injected))
+                    if actor_loss is not None:
+                        logged["losses/actor_loss"] = actor_loss
+                    for tag, value in logged.items():
+                        if not torch.isfinite(value):
+                            raise RuntimeError(f"non-finite {tag} at step {global_step}: {value.item()}")
+                        losses[tag] = value.item()
+                        writer.add_scalar(tag, losses[tag], global_step)
+                    sps = int(global_step / (time.time() - start_time - eval_time))
+                    writer.add_scalar("charts/SPS", sps, global_step)
+
+            if global_step % args.eval_frequency == 0 or global_step == args.total_timesteps:
+                eval_start = time.time()
+                envs.match_drift(eval_env, env)
+                eval_returns.append(evaluate(policy, eval_env, args.eval_episodes))
+                eval_steps.append(global_step)
+                writer.add_scalar("eval/episodic_return", eval_returns[-1], global_step)
+                writer.add_scalar("eval/auc", float(np.trapezoid(eval_returns, eval_steps)), global_step)
+                eval_time += time.time() - eval_start
+
+            if not injected and global_step >= injection_step:  # paper Appendix "Plasticity Injection Model"
+                injected = bool(inject(networks))
+                print(f"plasticity injection at the end of step {global_step}", file=sys.stderr, flush=True)
+            if checkpoint_due:  # the end of a step at which an episode ended: a resumed run continues from here
+                writer.flush()  # what was logged up to here is kept; a resumed run purges only later steps
+                save_checkpoint(run_dir / "checkpoint.pt", dict(
+                    args=dataclasses.asdict(args), run_name=run_name,
+                    **{name: obj.state_dict() for name, obj in stateful.items()},
+                    env=env_state, eval_env=eval_env.unwrapped.state_dict(),
+                    rng=dict(python=random.getstate(), numpy=np.random.get_state(), torch=torch.get_rng_state(),
+                             cuda=torch.cuda.get_rng_state_all() if device.type == "cuda" else None),
+                    loop=dict(global_step=global_step, n_updates=n_updates, actor_loss=actor_loss,
+                              injected=injected,
+                              last_return=last_return, eval_steps=eval_steps, eval_returns=eval_returns, losses=losses,
+                              eval_time=eval_time, elapsed=time.time() - start_time)))
+                next_checkpoint = (global_step // every + 1) * every
+                checkpoint_due = False
+                if stop_requested:
+                    status = "interrupted"
+                    break
+            if args.progress:
+                progress(global_step, last_return)
+
+        if args.save_model and status == "ok":  # the live parameters (a copy: no view into anything larger)
+            model = {name: {k: v.clone() for k, v in net.state_dict().items()}
+                     for name, net in (("actor", actor), ("qf1", qf1), ("qf2", qf2))}
+            torch.save(model, run_dir / f"{args.exp_name}.pt")
+            print(f"model saved to {run_dir / f'{args.exp_name}.pt'}", file=sys.stderr)
+    except KeyboardInterrupt:  # a second Ctrl-C: stop now; the last checkpoint (if any) stays
+        status = "interrupted"
+    except BaseException as e:
+        status, error = "failed", f"{type(e).__name__}: {e}"
+        raise
+    finally:
+        wall_time = time.time() - start_time
+        write_summary(run_dir / "summary.json", dict(
+            status=status, error=error, final_eval_return=eval_returns[-1] if eval_returns else None,
+            auc=float(np.trapezoid(eval_returns, eval_steps)) if eval_returns else None,
+            sps=global_step / max(wall_time - eval_time, 1e-9), wall_time_s=wall_time, eval_time_s=eval_time,
+            global_step=global_step, n_updates=n_updates, device=str(device), losses=losses,
+            physics_errors=env.unwrapped.physics_errors if env else 0,
+            eval_physics_errors=eval_env.unwrapped.physics_errors if eval_env else 0,
+            eval_steps=eval_steps, eval_returns=eval_returns, args=dataclasses.asdict(args)))
+        writer.close()
+        for opened in (env, eval_env):
+            if opened is not None:
+                opened.close()
+    if status == "interrupted":
+        where = (f"resume with: python {sys.argv[0]} --resume {run_dir}" if (run_dir / "checkpoint.pt").is_file()
+                 else "no checkpoint was written yet")
+        print(f"interrupted at step {global_step}; {where}", file=sys.stderr)
+        sys.exit(130)
+    (run_dir / "checkpoint.pt").unlink(missing_ok=True)  # finished: nothing to resume
+    final = "-" if not eval_returns else f"{eval_returns[-1]:.1f}"
+    print(f"done: final eval return {final}; summary in {run_dir / 'summary.json'}", file=sys.stderr)
