@@ -188,7 +188,8 @@ def title(key):
 def plot_curves(ax, data, ylabel):
     for i, (label, d) in enumerate(data.items()):
         color = f"C{i % 10}"
-        ax.plot(d["x"], d["mean"], color=color, label=f"{label} ({len(d['seeds']) if isinstance(d['seeds'], list) else d['seeds']})")
+        seeds = len(d["seeds"]) if isinstance(d["seeds"], list) else d["seeds"]
+        ax.plot(d["x"], d["mean"], color=color, label=f"{label} ({seeds})")
         ax.fill_between(d["x"], d["low"], d["high"], color=color, alpha=0.2, linewidth=0)
     ax.set_xlabel("env steps")
     ax.set_ylabel(ylabel)

@@ -238,12 +238,19 @@ class Progress:
     def __init__(self, total_runs, total_steps, skipped, stream=None):
         self.total_runs, self.total_steps, self.skipped = total_runs, total_steps, skipped
         self.stream = stream or sys.stderr
-        self.done = self.failed = self.steps_done = 0
+        self.done = self.failed = self.steps_done = self.steps_failed = 0
         self.start = time.time()
+
+    def finished(self, steps, ok):
+        """A run ended: its steps count towards the rate if it ended ok; either way they are no longer left."""
+        if ok:
+            self.done, self.steps_done = self.done + 1, self.steps_done + steps
+        else:
+            self.failed, self.steps_failed = self.failed + 1, self.steps_failed + steps
 
     def line(self, running, now=None):
         elapsed = (now or time.time()) - self.start
-        left = self.total_steps - self.steps_done
+        left = self.total_steps - self.steps_done - self.steps_failed
         eta = fmt_time(left / (self.steps_done / elapsed)) if self.steps_done and elapsed > 0 else "-"
         return (f"sweep: {self.done + self.failed}/{self.total_runs} runs finished ({self.done} ok, {self.failed} "
                 f"failed), {running} running, {self.skipped} skipped as done; elapsed {fmt_time(elapsed)} ETA {eta}")
@@ -269,11 +276,8 @@ def run_local(runs, runs_dir, algorithms_dir, workers, threads, interval=10.0):
                     continue
                 log.close()
                 del running[run]
-                if rc == 0:
-                    progress.done += 1
-                    progress.steps_done += env_steps(run)
-                else:
-                    progress.failed += 1
+                progress.finished(env_steps(run), rc == 0)
+                if rc != 0:
                     print(f"sweep: {run.name} exited with status {rc}; log in {runs_dir / run.name / 'log.txt'}",
                           file=sys.stderr, flush=True)
             if time.time() - last_line >= interval or not (queue or running):
@@ -335,8 +339,9 @@ class Job:
 
 def slurm_parameters(args):
     """submitit's parameters for the executor (AutoExecutor drops the slurm_* ones on the local cluster)."""
+    gpus = args.gpus if args.gpus is not None else (0 if args.backend == "submitit-local" else 1)
     params = dict(name=args.job_name, timeout_min=args.time, cpus_per_task=args.cpus_per_task,
-                  gpus_per_node=args.gpus, slurm_array_parallelism=args.array_parallelism,
+                  gpus_per_node=gpus, slurm_array_parallelism=args.array_parallelism,
                   slurm_signal_delay_s=args.signal_delay, nodes=1, tasks_per_node=1, mem_gb=args.mem_gb)
     if args.partition:
         params["slurm_partition"] = args.partition
@@ -391,7 +396,8 @@ def parse_args(argv=None):
     p.add_argument("--drifts", nargs="+", help="drift processes (default: periodic)")
     p.add_argument("--severities", nargs="+", help="drift severities (default: severe)")
     p.add_argument("--seeds", nargs="+", type=int, help="seeds")
-    p.add_argument("--flags", nargs="+", metavar="NAME=FLAGS", help="named extra flag sets, e.g. 'k3=--num-consolidation-variables 3'")
+    p.add_argument("--flags", nargs="+", metavar="NAME=FLAGS",
+                   help="named extra flag sets, e.g. 'k3=--num-consolidation-variables 3'")
     p.add_argument("--runs-dir", default="runs/sweep", help="folder of the sweep's cells (default: runs/sweep)")
     p.add_argument("--backend", choices=["local", "slurm", "submitit-local"], default="local",
                    help="local: a process pool here; slurm: submitit array jobs;\nsubmitit-local: the slurm code path "
@@ -407,7 +413,7 @@ def parse_args(argv=None):
     s.add_argument("--qos", help="Slurm QOS")
     s.add_argument("--time", type=int, default=2880, help="time limit of a job in minutes (default 2880, two days);"
                    "\na job that reaches it is requeued and resumes from its checkpoint")
-    s.add_argument("--gpus", type=int, default=1, help="GPUs per job (default 1)")
+    s.add_argument("--gpus", type=int, help="GPUs per job (default 1; submitit-local: 0)")
     s.add_argument("--cpus-per-task", type=int, default=8, help="CPUs per job, also its OMP_NUM_THREADS (default 8)")
     s.add_argument("--mem-gb", type=int, default=32, help="memory per job in GB (default 32)")
     s.add_argument("--array-parallelism", type=int, default=64, help="jobs of the array running at once (default 64)")

@@ -184,10 +184,11 @@ def test_slurm_job_list_and_parameters(tmp_path):
 def test_progress_line_counts_and_eta():
     p = sweep.Progress(total_runs=4, total_steps=1000, skipped=2)
     assert p.line(running=2, now=p.start + 5).endswith("ETA -")
-    p.done, p.failed, p.steps_done = 1, 1, 250
+    p.finished(250, ok=True)
+    p.finished(250, ok=False)  # a failed run's steps are not left to do, and not part of the rate
     line = p.line(running=2, now=p.start + 10)
     assert "2/4 runs finished (1 ok, 1 failed), 2 running, 2 skipped" in line
-    assert line.endswith("elapsed 0:00:10 ETA 0:00:30")  # 750 steps left at 25 steps/s
+    assert line.endswith("elapsed 0:00:10 ETA 0:00:20")  # 500 steps left at 25 steps/s
 
 
 # Statistics ------------------------------------------------------------------------------------------------------
@@ -349,7 +350,7 @@ def test_sweep_reruns_only_the_killed_run_and_resumes_it(fake, tmp_path, backend
     algos, env, log = fake
     runs_dir = tmp_path / "runs"
     env["FAKE_DIE"] = "fake_b:2"
-    extra = ["--backend", backend, "--workers", "2"] + (["--gpus", "0"] if backend != "local" else [])
+    extra = ["--backend", backend, "--workers", "2"]
     first = subprocess.run(sweep_cmd(algos, runs_dir, *extra), cwd=ROOT, env=env, capture_output=True, text=True,
                            timeout=120)
     assert first.returncode == 1, first.stderr  # one run failed
