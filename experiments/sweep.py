@@ -1,9 +1,9 @@
 """Run a grid of experiments: scripts x env ids x drifts x severities x seeds x flag sets, on this machine or on a
 Slurm cluster (docs/experiments.md).
 
-    python experiments/sweep.py experiments/paper/fig4_bodies.toml --dry-run
-    python experiments/sweep.py experiments/paper/fig4_bodies.toml --runs-dir runs/paper --workers 2
-    python experiments/sweep.py experiments/paper/fig4_bodies.toml --runs-dir runs/paper --backend slurm \\
+    python experiments/sweep.py experiments/paper/fig5_bodies.toml --dry-run
+    python experiments/sweep.py experiments/paper/fig5_bodies.toml --runs-dir runs/paper --workers 2
+    python experiments/sweep.py experiments/paper/fig5_bodies.toml --runs-dir runs/paper --backend slurm \\
         --partition gpu --time 2880 --gpus 1 --cpus-per-task 8 --array-parallelism 64
     python experiments/sweep.py --scripts td3 sf_sc --env-ids cheetah --drifts none periodic --seeds 1 2 \\
         --flags "tiny=--total-timesteps 5000 --hidden-dim 64 --batch-size 64" --runs-dir runs/demo

@@ -126,7 +126,7 @@ def paper_totals(name, runs_dir):
 
 
 def test_dry_run_counts_of_the_paper_grids(tmp_path):
-    totals, _ = paper_totals("fig4_bodies", tmp_path)
+    totals, _ = paper_totals("fig5_bodies", tmp_path)
     # 8 methods x 5 seeds on 3 bodies at 2M steps, and on humanoid at 3M
     assert (totals["runs"], totals["env_steps"]) == (160, 8 * 5 * (3 * 2_000_000 + 3_000_000))
     totals, _ = paper_totals("fig3_fourrooms", tmp_path)
@@ -142,7 +142,7 @@ def test_dry_run_counts_of_the_paper_grids(tmp_path):
     assert (totals["done"], totals["resume"], totals["to_run"]) == (3, 1, 97)
     assert totals["env_steps_to_run"] == totals["env_steps"] - 3 * sweep.env_steps(runs[0])
     fig1 = {r.name for r in paper_totals("fig1_humanoid", tmp_path)[1]}
-    assert fig1 <= {r.name for r in paper_totals("fig4_bodies", tmp_path)[1]}  # shared cells run once
+    assert fig1 <= {r.name for r in paper_totals("fig5_bodies", tmp_path)[1]}  # shared cells run once
 
 
 def test_every_paper_grid_loads():
