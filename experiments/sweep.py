@@ -190,14 +190,20 @@ def command(run, cell_dir, algorithms_dir, python=sys.executable):
             "--severity", run.severity, "--exp-name", run.exp_name, "--runs-dir", str(cell_dir), *run.flags], what
 
 
-def prepare(run, cell_dir):
-    """Before a fresh run or rerun: write the cell's sweep.json; move a dead run folder aside into stale/."""
-    what, latest = state(cell_dir)
+def check_flags(run, cell_dir):
+    """A cell folder that an earlier sweep ran with other flags is refused (ValueError): same name, other run."""
     manifest = cell_dir / "sweep.json"
     if manifest.exists():
         old = json.loads(manifest.read_text())
         if tuple(old.get("flags", ())) != run.flags:
             raise ValueError(f"cell {run.name} was run with flags {old.get('flags')}, not {list(run.flags)}")
+
+
+def prepare(run, cell_dir):
+    """Before a fresh run or rerun: write the cell's sweep.json; move a dead run folder aside into stale/."""
+    what, latest = state(cell_dir)
+    check_flags(run, cell_dir)
+    manifest = cell_dir / "sweep.json"
     cell_dir.mkdir(parents=True, exist_ok=True)
     manifest.write_text(json.dumps({**asdict(run), "flags": list(run.flags), "name": run.name}, indent=2))
     if what == "rerun":
@@ -471,6 +477,12 @@ def main(argv=None):
               f"(--skip-missing leaves their runs out)", file=sys.stderr)
         return 2
     runs = [r for r in runs if r.script not in missing]
+    try:
+        for run in runs:  # before any work
+            check_flags(run, runs_dir / run.name)
+    except ValueError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
     if args.workers < 1:
         print(f"error: --workers must be >= 1, got {args.workers}", file=sys.stderr)
         return 2

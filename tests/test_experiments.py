@@ -161,6 +161,11 @@ def test_bad_input_exits_2_before_any_work(tmp_path, capsys):
     assert sweep.main(["--scripts", "td3", *base, "--workers", "0"]) == 2
     assert plot.main([str(tmp_path / "nothing")]) == 2
     assert "error:" in capsys.readouterr().err and not (tmp_path / "runs").exists()
+    cell = tmp_path / "runs" / "td3__cheetah__periodic__severe__default__s1"
+    cell.mkdir(parents=True)
+    (cell / "sweep.json").write_text(json.dumps({"flags": ["--hidden-dim", "64"]}))  # an earlier sweep, other flags
+    assert sweep.main(["--scripts", "td3", *base]) == 2 and list(cell.iterdir()) == [cell / "sweep.json"]
+    assert "error: cell td3__cheetah__periodic__severe__default__s1 was run with flags" in capsys.readouterr().err
 
 
 def test_slurm_job_list_and_parameters(tmp_path):
