@@ -288,6 +288,17 @@ def start_episode(env, scale):
     return obs, state
 
 
+def env_step(env, action, next_scale):
+    """One step of one training env. At an episode end the next episode starts at once, at mass scale
+    next_scale(). Returns (the obs the policy sees next, reward, terminated, truncated, info, the ended episode's
+    final obs if it was truncated (the bootstrap's; else None), the new episode's start state (else None))."""
+    obs, reward, terminated, truncated, info = env.step(action)
+    final, start = (np.array(obs) if truncated else None), None
+    if terminated or truncated:
+        obs, start = start_episode(env, next_scale())
+    return obs, reward, terminated, truncated, info, final, start
+
+
 def evaluate(policy, eval_env, episodes):
     """Mean return of `episodes` deterministic episodes (the eval env is held at the training drift)."""
     returns = []
@@ -501,7 +512,8 @@ if __name__ == "__main__":
                 clipped = action.clamp(-1.0, 1.0).cpu().numpy()  # the stored action keeps its log-prob
                 final_obs, step_rewards, step_ends = {}, np.zeros(args.num_envs), np.zeros((2, args.num_envs), bool)
                 for i, env in enumerate(train_envs):
-                    raw_obs[i], reward, term, trunc, info = env.step(clipped[i])
+                    raw_obs[i], reward, term, trunc, info, final, start = env_step(
+                        env, clipped[i], lambda: block_scale(drift, global_step, block))
                     episode_actions[i].append(clipped[i])
                     step_rewards[i], step_ends[:, i] = reward, (term, trunc)
                     episode_returns[i], episode_lengths[i] = episode_returns[i] + reward, episode_lengths[i] + 1
@@ -513,9 +525,8 @@ if __name__ == "__main__":
                         writer.add_scalar("drift/value", info["drift"], global_step)
                         last_return, episode_returns[i], episode_lengths[i] = episode_returns[i], 0.0, 0
                         if trunc:
-                            final_obs[i] = raw_obs[i].copy()
-                        raw_obs[i], episode_starts[i] = start_episode(env, block_scale(drift, global_step, block))
-                        episode_actions[i] = []
+                            final_obs[i] = final
+                        episode_starts[i], episode_actions[i] = start, []
                 rewards[step] = torch.as_tensor(step_rewards, device=device)
                 terminated[step], truncated[step] = torch.as_tensor(step_ends[0]), torch.as_tensor(step_ends[1])
                 obs_rms.update(raw_obs)

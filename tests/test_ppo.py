@@ -70,6 +70,38 @@ def test_truncation_bootstraps_from_the_final_observation_not_the_reset_one(ppo)
     assert adv[0, 0].item() == pytest.approx(0.9 * 7.0 - 1.0)  # r + gamma V(final) - V(s), nothing from row 1
 
 
+class FakeBody:
+    """Observation [t] at step t, truncated at t = 2, reset to [100]; records its holds."""
+
+    def __init__(self):
+        self.unwrapped, self.t, self.holds = self, 0, []
+
+    def hold(self, drift):
+        self.holds.append(drift)
+
+    def state_dict(self):
+        return {"t": self.t, "held": self.holds[-1]}
+
+    def reset(self):
+        self.t = 100
+        return np.array([100.0]), {}
+
+    def step(self, action):
+        self.t += 1
+        return np.array([float(self.t)]), 1.0, False, self.t == 2, {"drift": 1.0}
+
+
+def test_env_step_keeps_the_truncated_final_obs_for_the_bootstrap_and_starts_the_next_episode(ppo):
+    env = FakeBody()
+    out = ppo.env_step(env, np.zeros(1), lambda: 0.7)
+    assert out[0].tolist() == [1.0] and out[5] is None and out[6] is None and env.holds == []
+    obs, reward, terminated, truncated, _, final, start = ppo.env_step(env, np.zeros(1), lambda: 0.7)
+    assert truncated and not terminated and reward == 1.0
+    assert final.tolist() == [2.0]  # the ended episode's last obs, not the reset one
+    assert obs.tolist() == [100.0]  # the policy goes on from the next episode's first obs
+    assert env.holds == [0.7] and start == {"t": 2, "held": 0.7}  # held before the state is taken, then reset
+
+
 def test_running_observation_statistics_by_hand(ppo):
     """Batches merged exactly into a prior of epsilon samples (mean 0, var 1); normalising clips and freezes."""
     rng = np.random.default_rng(0)
