@@ -96,9 +96,10 @@ def test_utility_is_the_running_contribution_by_hand(td3_cbp):
 
     with torch.no_grad():
         net[2].weight[:] = torch.tensor([[2.0, 0.0, 1.0], [0.0, 1.0, 1.0]])  # column sums: 2, 1, 2
-        net(torch.tensor([[5.0, 5.0]]))  # acting: under no_grad, not the update's h
-    target(torch.tensor([[7.0, 7.0]]))  # another network's forward
     net(torch.tensor([[-1.0, -1.0], [0.0, 4.0]]))  # h = [[0, 0, 2.5], [0, 4, 0]]: mean |h| = [0, 2, 1.25]
+    with torch.no_grad():
+        net(torch.tensor([[5.0, 5.0]]))  # acting, targets, evaluation: under no_grad, not the update's h
+    target(torch.tensor([[7.0, 7.0]]))  # another network's forward
     cbp.step(other)  # another optimizer's step: not these units
     torch.testing.assert_close(cbp.utility[0], torch.tensor([0.3, 0.3, 0.0]))
     cbp.step(opt)  # c = [0, 2, 2.5]
