@@ -15,7 +15,7 @@ import envs
 
 DRIFTS = ("periodic", "nonperiodic", "ou", "none")
 TINY = ["--env-id", "cheetah", "--num-envs", "2", "--num-steps", "256", "--num-minibatches", "4",
-        "--update-epochs", "2", "--hidden-dim", "16", "--total-timesteps", "5120", "--eval-frequency", "3000",
+        "--update-epochs", "2", "--hidden-dim", "16", "--total-timesteps", "4608", "--eval-frequency", "3000",
         "--eval-episodes", "1", "--drift-period", "3000", "--episodes-per-change", "1", "--checkpoint-frequency",
         "1000", "--no-progress", "--seed", "3"]
 SUMMARY_KEYS = {"status", "error", "final_eval_return", "auc", "sps", "wall_time_s", "eval_time_s", "global_step",
@@ -102,6 +102,29 @@ def test_env_step_keeps_the_truncated_final_obs_for_the_bootstrap_and_starts_the
     assert env.holds == [0.7] and start == {"t": 2, "held": 0.7}  # held before the state is taken, then reset
 
 
+def test_clipped_surrogate_and_clipped_value_loss_by_hand(ppo):
+    """Ratios 1.5 and 0.5 with advantages +1 and -2 (clip 0.2): the surrogate takes the pessimistic term of each;
+    the value loss the larger of the plain and the clipped error around the rollout's values."""
+    torch.manual_seed(0)
+    agent = ppo.Agent(3, 2, 8)
+    obs, act = torch.randn(2, 3), torch.randn(2, 2)
+    with torch.no_grad():
+        _, logp, entropy, value = agent.get_action_and_value(obs, act)
+    mb = dict(obs=obs, actions=act, logprobs=logp - torch.log(torch.tensor([1.5, 0.5])),
+              advantages=torch.tensor([1.0, -2.0]), values=value - torch.tensor([0.5, -0.1]),
+              returns=value + torch.tensor([1.0, 1.0]))
+    loss, stats = ppo.ppo_loss(agent, mb, 0.2, True, False, 0.01, 0.5)
+    pg = 0.5 * (max(-1.0 * 1.5, -1.0 * 1.2) + max(2.0 * 0.5, 2.0 * 0.8))  # = 0.5 (-1.2 + 1.6)
+    # sample 0: new value is 0.5 above the old one, clipped to 0.2 above: errors 1.0 and 1.3; sample 1: 0.1 within
+    v = 0.5 * 0.5 * (max(1.0**2, 1.3**2) + 1.0**2)
+    assert stats["pg_loss"].item() == pytest.approx(pg, abs=1e-5)
+    assert stats["v_loss"].item() == pytest.approx(v, abs=1e-5)
+    assert stats["clipfrac"].item() == 1.0
+    assert loss.item() == pytest.approx(pg - 0.01 * entropy.mean().item() + 0.5 * v, abs=1e-5)
+    _, plain = ppo.ppo_loss(agent, mb, 0.2, False, False, 0.01, 0.5)
+    assert plain["v_loss"].item() == pytest.approx(0.5 * 0.5 * (1.0 + 1.0), abs=1e-5)
+
+
 def test_running_observation_statistics_by_hand(ppo):
     """Batches merged exactly into a prior of epsilon samples (mean 0, var 1); normalising clips and freezes."""
     rng = np.random.default_rng(0)
@@ -170,9 +193,9 @@ def test_smoke_run(drift, tmp_path_factory):
     proc, run_dir, s = tiny_run(drift, tmp_path_factory, extra_of(drift))
     assert SUMMARY_KEYS <= set(s)
     assert s["status"] == "ok" and s["error"] is None and s["device"] == "cpu"
-    # 10 iterations of 2 x 256 samples; 2 epochs x 4 minibatches each; evaluations at 3000 (mid-rollout), the end
-    assert s["global_step"] == s["env_samples"] == 5120 and s["n_updates"] == 80
-    assert s["eval_steps"] == [3000, 5120]
+    # 9 iterations of 2 x 256 samples; 2 epochs x 4 minibatches each; evaluations at 3000 (mid-rollout), the end
+    assert s["global_step"] == s["env_samples"] == 4608 and s["n_updates"] == 72
+    assert s["eval_steps"] == [3000, 4608]
     numbers = [s[k] for k in ("final_eval_return", "auc", "sps", "wall_time_s")] + s["eval_returns"]
     assert all(isinstance(x, float) and math.isfinite(x) for x in numbers), numbers
     assert s["physics_errors"] == 0 and s["args"]["drift"] == drift
@@ -180,7 +203,7 @@ def test_smoke_run(drift, tmp_path_factory):
     assert "Traceback" not in proc.stderr
     first, last = proc.stderr.strip().splitlines()[0], proc.stderr.strip().splitlines()[-1]
     assert first.startswith("ppo: cheetah, drift " + drift + " (severe), seed 3, device cpu, hidden 16, 2 envs x 256")
-    assert "5120 samples (10 iterations)" in first and str(run_dir) in first
+    assert "4608 samples (9 iterations)" in first and str(run_dir) in first
     assert last.startswith("done: final eval return") and last.endswith(str(run_dir / "summary.json"))
 
     tags = scalars(run_dir)
@@ -190,7 +213,7 @@ def test_smoke_run(drift, tmp_path_factory):
     assert values(tags, "eval/episodic_return") == pytest.approx(s["eval_returns"])
     assert values(tags, "eval/auc")[-1] == pytest.approx(s["auc"])
     assert [step for step, _ in tags["charts/episodic_length"]] == [2000, 2000, 4000, 4000]  # both envs, together
-    assert values(tags, "charts/learning_rate")[-1] == pytest.approx(3e-4 / 10)  # annealed: the last of 10
+    assert values(tags, "charts/learning_rate")[-1] == pytest.approx(3e-4 / 9)  # annealed: the last of 9
 
     # the drift clock: episodes start at samples 0, 2000, 4000 (both envs); a block is 1000 samples
     drift_process = envs.make_env("cheetah", drift, "severe", 3, period=3000).unwrapped.drift
@@ -198,7 +221,7 @@ def test_smoke_run(drift, tmp_path_factory):
     logged = dict(tags["drift/value"])  # at each episode end the ended episode's scale, at each iteration end env 0's
     assert [v for step, v in tags["drift/value"] if step == 2000] == pytest.approx([scales[0]] * 2)
     assert [v for step, v in tags["drift/value"] if step == 4000] == pytest.approx([scales[1]] * 2)
-    assert logged[5120] == pytest.approx(scales[2])
+    assert logged[4608] == pytest.approx(scales[2])
     if drift == "none":
         assert set(scales) == {1.0}
     else:
@@ -210,7 +233,7 @@ def test_save_model_holds_the_agent_and_the_observation_statistics(tmp_path_fact
     _, run_dir, _ = tiny_run("periodic", tmp_path_factory, extra_of("periodic"))
     model = torch.load(run_dir / "ppo.pt", weights_only=True)
     assert set(model) == {"agent", "obs_rms"} and "actor_logstd" in model["agent"]
-    assert model["obs_rms"]["count"].item() == pytest.approx(1e-4 + 2 * (1 + 5120 // 2))  # every obs the policy acted on
+    assert model["obs_rms"]["count"].item() == pytest.approx(1e-4 + 2 * (1 + 4608 // 2))  # every obs the policy acted on
 
 
 @pytest.mark.slow
@@ -227,7 +250,7 @@ def test_ctrl_c_mid_episode_checkpoints_and_resumes_to_the_same_numbers(tmp_path
     assert "Traceback" not in output and "stopping at the end of this iteration" in output
     assert f"resume with: python algorithms/ppo.py --resume {run_dir}" in output
     s = summary(run_dir)
-    assert s["status"] == "interrupted" and s["global_step"] % 512 == 0 and s["global_step"] < 5120
+    assert s["status"] == "interrupted" and s["global_step"] % 512 == 0 and s["global_step"] < 4608
     checkpoint = torch.load(run_dir / "checkpoint.pt", weights_only=False)
     assert 0 < len(checkpoint["episode_actions"][0]) < 1000  # mid-episode: the resume replays it
     proc, _ = run_script("ppo", ["--resume", run_dir], tmp_path / "runs")
