@@ -25,6 +25,11 @@ EDITABLE = {  # (base, sibling): the base lines (by a piece of their text) that 
     ("dqn.py", "dqn_plast.py"): (60,),
     ("td3.py", "td3_cbp.py"): (64,),  # the ContinualBackprop class: ~36 lines; no base line edited
     ("dqn.py", "dqn_cbp.py"): (64,),
+    # the forward pass reads psi through Recall (~25 lines); the chain is built without backflow
+    ("sf_sc.py", "sf_sc_xattn.py"): ("def forward(self, x, a, w", "return tuple(head(h) @ w", "args.consolidation_lr)",
+                                     60),
+    ("dqn_sf_sc.py", "dqn_sf_sc_xattn.py"): ("def forward(self, x, w", "return self.sf(x, w) @ w",
+                                             "args.c1, args.consolidation_lr)", 60),
 }
 
 
@@ -57,6 +62,7 @@ def test_sc_script_is_its_base_plus_the_method(base, method):
     marks = ("class EWC:", "penalty.backward()") if "_ewc" in method else ("Consolidation(", "consolidation.step()")
     marks = ("class InjectedHead(", "inject(networks)") if "_plast" in method else marks
     marks = ("class ContinualBackprop:", "cbp.step(") if "_cbp" in method else marks
+    marks = ("class Recall(", "torch.func.vmap(", "backflow=False") if "_xattn" in method else marks
     assert all(mark in added_text for mark in marks)  # the method is what it shows
 
     outside, _ = diff(base, method, docstring_end(base), docstring_end(method))
