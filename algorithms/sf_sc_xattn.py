@@ -1,0 +1,685 @@
+"""SF + SC with cross-attention recall over the timescales (paper Section 5, Fig. 6, Appendix N) on a drifting body.
+
+No backflow into u_1 (docs/xattn.md): every psi of the SF side (TD loss, target, actor) is psi_recalled, read by
+`Recall` from the SFs of the K consolidation variables. Everything else is sf_sc.py:
+
+Synaptic consolidation (paper Section 4, Eqs. 12-14, Algorithm 1; docs/consolidation.md): every parameter of the
+SF side (feature-task net and both SF heads; not the actor, not w) is the first of a chain of K variables;
+`consolidation.step()` runs right after each L_psi optimizer step. Everything else is sf.py:
+
+Q(s, a, w) = psi(s, a, w)^T w (paper Eq. 2), learned with two losses (Section 3.2, Eqs. 5-7):
+  L_w   = 0.5 (r - phi_bar^T w)^2, phi_bar = h / |h| with a stop-gradient: trains only w (every 10 env steps);
+  L_psi = TD loss through Q_i = psi_i^T w with TD3's clipped double-Q target: trains the feature-task net and
+          the twin SF heads. The actor sees [obs, w/|w|] and maximises Q_1.
+Feature-task net [obs, w/|w|, a] -> Linear -> LayerNorm -> Tanh -> Linear(feature_dim) = h; SF heads h -> MLP ->
+psi_i (table "Simple SF with Synaptic Consolidation Hyperparameters"). The rest is td3.py; docs/continuous.md.
+
+    python algorithms/sf_sc_xattn.py --env-id humanoid --drift ou
+    python algorithms/sf_sc_xattn.py --env-id cheetah --hidden-dim 256 --batch-size 256 --total-timesteps 50000  # CPU
+    python algorithms/sf_sc_xattn.py --resume runs/<run folder>  # continue an interrupted run from its checkpoint
+"""
+import copy
+import dataclasses
+import importlib.util
+import json
+import math
+import os
+import random
+import signal
+import sys
+import time
+from collections import deque
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Literal, Optional
+
+import numpy as np
+import torch
+import torch.nn as nn
+import torch.nn.functional as F
+import torch.optim as optim
+import tyro
+from torch.utils.tensorboard import SummaryWriter
+
+sys.path.append(str(Path(__file__).resolve().parent.parent))
+import envs  # noqa: E402
+from consolidation import Consolidation  # noqa: E402
+
+
+@dataclass
+class Args:
+    exp_name: str = os.path.basename(__file__)[: -len(".py")]
+    """the name of this experiment"""
+    seed: int = 1
+    """seed of the experiment (torch, numpy, random, the env's drift; eval env: seed + 100)"""
+    torch_deterministic: bool = True
+    """if toggled, deterministic torch algorithms (`torch.use_deterministic_algorithms`, cudnn, cuBLAS workspace)"""
+    cuda: bool = True
+    """if toggled, cuda will be enabled when available"""
+    track: bool = False
+    """if toggled, this experiment will be tracked with Weights and Biases (needs `pip install wandb`)"""
+    wandb_project_name: str = "fast-slow-sf"
+    """the wandb's project name"""
+    wandb_entity: Optional[str] = None
+    """the entity (team) of wandb's project"""
+    save_model: bool = False
+    """whether to save the live parameters into `{runs_dir}/{run_name}/{exp_name}.pt` at the end"""
+    runs_dir: str = "runs"
+    """folder that receives `{run_name}/` (TensorBoard events, summary.json, checkpoint, saved model)"""
+    progress: bool = True
+    """print a progress line to stderr about every 10 seconds"""
+    checkpoint_frequency: int = 50_000
+    """env steps between checkpoints (written at the first episode end after each multiple; 0: none)"""
+    resume: Optional[str] = None
+    """a run folder to continue from its checkpoint.pt, with that run's saved arguments"""
+
+    # Environment (paper Appendix "Environments: Continuous Control in MuJoCo"; docs/envs.md)
+    env_id: str = "humanoid"
+    """cheetah, walker, quadruped, humanoid, or any dm_control `domain-task`"""
+    drift: Literal["periodic", "nonperiodic", "ou", "none"] = "periodic"
+    """drift process of the mass scale"""
+    severity: Literal["mild", "moderate", "severe"] = "severe"
+    """drift amplitude: 25 / 50 / 100 % of a_max"""
+    a_max: float = 0.8
+    """maximum relative mass change: the mass scale lies in [1 - severity * a_max, 1 + severity * a_max]"""
+    drift_period: Optional[int] = None
+    """period P (env steps) of the periodic / non-periodic drift; None = the env's default (250,000)"""
+    episodes_per_change: int = 10
+    """episodes between two changes of the mass scale"""
+
+    # Algorithm (paper tables "MuJoCo Environment Specific Parameters", "Simple SF with SC Hyperparameters")
+    total_timesteps: Optional[int] = None
+    """total env steps; None = the paper budget for the body (2M; humanoid 3M)"""
+    learning_rate: float = 1e-4
+    """Adam learning rate of the actor and the SF side (feature-task net + SF heads)"""
+    buffer_size: int = int(1e6)
+    """replay memory size (transitions)"""
+    gamma: float = 0.99
+    """discount factor"""
+    tau: float = 0.01
+    """target smoothing coefficient"""
+    batch_size: int = 1024
+    """minibatch size sampled from the replay memory"""
+    hidden_dim: int = 1024
+    """width of every hidden layer (actor, feature-task net, SF heads)"""
+    n_step: int = 3
+    """n of the n-step returns (built at sampling time; never across an episode end)"""
+    learning_starts: int = 5000
+    """env steps of uniformly random actions before learning starts"""
+    train_frequency: int = 2
+    """env steps between gradient updates"""
+    policy_frequency: int = 2
+    """critic updates per actor (and target) update, TD3's delay (CleanRL's counts env steps; this counts updates)"""
+    exploration_noise: float = 0.2
+    """std of the Gaussian exploration noise"""
+    policy_noise: float = 0.2
+    """std of the target policy smoothing noise"""
+    noise_clip: float = 0.3
+    """clip of the target policy smoothing noise"""
+    feature_dim: int = 10
+    """dimension of the features phi, the SFs psi and the reward weights w"""
+    w_learning_rate: Optional[float] = None
+    """Adam learning rate of w on L_w; None = the paper's per-body value (cheetah 1e-3, walker 1e-8,
+    quadruped 1e-9, humanoid 1e-8; 1e-3 for any other domain)"""
+    w_train_frequency: int = 10
+    """env steps between updates of w (a multiple of --train-frequency: w uses that step's minibatch)"""
+
+    # Synaptic consolidation (paper Section 4, table "Simple SF with Synaptic Consolidation Hyperparameters")
+    num_consolidation_variables: int = 9
+    """K, the number of variables u_1..u_K of each consolidated parameter (u_1 is the live parameter)"""
+    g12: float = 0.125
+    """flow g_12 between u_1 and u_2; g_{k,k+1} = g12 * 2^-(k-1)"""
+    c1: float = 2.0
+    """capacity C_1 of u_1; C_k = c1 * 2^(k-1)"""
+    consolidation_lr: float = 1.0
+    """consolidation learning rate (scales every Euler step eta_k = lr / C_k; plain SGD-like, never Adam)"""
+
+    # Cross-attention recall (paper Section 5, Appendix N; the paper gives no sizes: docs/xattn.md)
+    attention_dim: int = 10
+    """D, the width of the query and key projections W_q w and W_k d_k"""
+    attention_gain: float = 1.0
+    """initial value of the learned gain gamma_v of the recalled term"""
+
+    # Evaluation
+    eval_frequency: int = 10_000
+    """env steps between evaluations (and one at the end)"""
+    eval_episodes: int = 10
+    """deterministic episodes per evaluation, under the training env's current drift"""
+
+
+def paper_budget(env_id):
+    return 3_000_000 if envs.BODIES.get(env_id, env_id).split("-")[0] == "humanoid" else 2_000_000
+
+
+W_LEARNING_RATES = {"cheetah": 1e-3, "walker": 1e-8, "quadruped": 1e-9, "humanoid": 1e-8}  # paper table
+
+
+def paper_w_learning_rate(env_id):
+    return W_LEARNING_RATES.get(envs.BODIES.get(env_id, env_id).split("-")[0], 1e-3)
+
+
+def validate(args):
+    """Refuse bad input before any work (ValueError saying what is wrong)."""
+    envs.check_env_id(args.env_id)
+    if args.env_id == envs.FOURROOMS:
+        raise ValueError("this script is for the DeepMind Control bodies; four rooms has discrete actions")
+    positive = ["total_timesteps", "buffer_size", "batch_size", "hidden_dim", "n_step", "train_frequency",
+                "policy_frequency", "eval_frequency", "eval_episodes", "learning_rate", "tau", "episodes_per_change"]
+    positive += ["drift_period"] if args.drift_period is not None else []
+    positive += ["feature_dim", "w_learning_rate", "w_train_frequency"]
+    positive += ["g12", "c1", "consolidation_lr"]
+    positive += ["attention_dim"]
+    if args.num_consolidation_variables < 2:
+        raise ValueError(f"--num-consolidation-variables must be >= 2, got {args.num_consolidation_variables}")
+    for name in positive:
+        if not getattr(args, name) > 0:
+            raise ValueError(f"--{name.replace('_', '-')} must be > 0, got {getattr(args, name)}")
+    for name in ["learning_starts", "exploration_noise", "policy_noise", "noise_clip", "checkpoint_frequency"]:
+        if not getattr(args, name) >= 0:
+            raise ValueError(f"--{name.replace('_', '-')} must be >= 0, got {getattr(args, name)}")
+    if not args.learning_starts < args.total_timesteps:
+        raise ValueError(f"--learning-starts ({args.learning_starts}) must be < --total-timesteps "
+                         f"({args.total_timesteps})")
+    if args.w_train_frequency % args.train_frequency != 0:
+        raise ValueError(f"--w-train-frequency ({args.w_train_frequency}) must be a multiple of "
+                         f"--train-frequency ({args.train_frequency})")
+    if args.batch_size > args.buffer_size:
+        raise ValueError(f"--batch-size ({args.batch_size}) must be <= --buffer-size ({args.buffer_size})")
+    if not (0 <= args.gamma <= 1 and args.tau <= 1 and 0 <= args.a_max < 1):
+        raise ValueError("need 0 <= gamma <= 1, 0 < tau <= 1 and 0 <= a_max < 1")
+    if args.track and importlib.util.find_spec("wandb") is None:
+        raise ValueError("--track needs Weights and Biases: pip install wandb")
+
+
+def fail(message):
+    """Bad input: one line and exit status 2, before any work (no run folder, no traceback)."""
+    print(f"error: {message}", file=sys.stderr)
+    sys.exit(2)
+
+
+class ReplayBuffer:
+    """Transitions in numpy ring arrays. n-step returns are built at sampling time from consecutive entries
+    of one episode: a terminal stops the sum with no bootstrap; a truncation (or the newest entry) stops it
+    and bootstraps from that entry's stored next_obs; the discount is gamma^k for the k steps actually used."""
+
+    ARRAYS = ("obs", "next_obs", "actions", "rewards", "terminated", "ends")
+
+    def __init__(self, size, obs_dim, act_dim, n_step, gamma, seed):
+        self.obs, self.next_obs = np.zeros((size, obs_dim), np.float32), np.zeros((size, obs_dim), np.float32)
+        self.actions, self.rewards = np.zeros((size, act_dim), np.float32), np.zeros(size, np.float32)
+        self.terminated, self.ends = np.zeros(size, bool), np.zeros(size, bool)  # ends: terminated or truncated
+        self.size, self.n_step, self.gamma, self.rng = size, n_step, gamma, np.random.default_rng(seed)
+        self.pos, self.full = 0, False
+
+    def __len__(self):
+        return self.size if self.full else self.pos
+
+    def add(self, obs, next_obs, action, reward, terminated, truncated):
+        i = self.pos
+        self.obs[i], self.next_obs[i], self.actions[i], self.rewards[i] = obs, next_obs, action, reward
+        self.terminated[i], self.ends[i] = terminated, terminated or truncated
+        self.pos, self.full = (i + 1) % self.size, self.full or i + 1 == self.size
+
+    def sample(self, batch_size):
+        idx = self.rng.integers(0, len(self), batch_size)
+        newest = (self.pos - 1) % self.size
+        returns, discounts = np.zeros(batch_size, np.float32), np.ones(batch_size, np.float32)
+        last, alive, bootstrap = idx.copy(), np.ones(batch_size, bool), np.ones(batch_size, bool)
+        for k in range(self.n_step):
+            j = (idx + k) % self.size
+            returns += alive * discounts * self.rewards[j]  # discounts = gamma^k while alive
+            last = np.where(alive, j, last)
+            bootstrap &= ~(alive & self.terminated[j])
+            discounts = np.where(alive, discounts * self.gamma, discounts)
+            alive &= ~self.ends[j] & (j != newest)  # never read past an episode end or the write head
+        return dict(obs=self.obs[idx], actions=self.actions[idx], returns=returns, next_obs=self.next_obs[last],
+                    discounts=discounts * bootstrap, rewards=self.rewards[idx], next_obs_1=self.next_obs[idx])
+
+    def state_dict(self):
+        """The filled part of the arrays (as tensors: torch.save writes them without a copy) and the sampler."""
+        n = len(self)
+        arrays = {name: torch.from_numpy(getattr(self, name)[:n]) for name in self.ARRAYS}
+        return {**arrays, "pos": self.pos, "full": self.full, "rng": self.rng.bit_generator.state}
+
+    def load_state_dict(self, state):
+        for name in self.ARRAYS:
+            getattr(self, name)[: len(state[name])] = state[name].numpy()
+        self.pos, self.full, self.rng.bit_generator.state = state["pos"], state["full"], state["rng"]
+
+class SFNetwork(nn.Module):
+    """The SF side: feature-task net [obs, w/|w|, a] -> h (phi = h/|h|) and twin SF heads h -> psi_i."""
+
+    def __init__(self, obs_dim, act_dim, feature_dim, hidden_dim):
+        super().__init__()
+        self.feature_task = nn.Sequential(nn.Linear(obs_dim + feature_dim + act_dim, hidden_dim),
+                                          nn.LayerNorm(hidden_dim), nn.Tanh(), nn.Linear(hidden_dim, feature_dim))
+        self.heads = nn.ModuleList([nn.Sequential(nn.Linear(feature_dim, hidden_dim), nn.ReLU(),
+                                                  nn.Linear(hidden_dim, hidden_dim), nn.ReLU(),
+                                                  nn.Linear(hidden_dim, feature_dim)) for _ in range(2)])
+
+    def features(self, x, w_unit, a):
+        """h(s, a, w); the basis features are phi = h / |h|."""
+        return self.feature_task(torch.cat([x, w_unit.expand(len(x), -1), a], 1))
+
+    def forward(self, x, a, w, heads=None, sfs=False):
+        """(Q_1, Q_2) with Q_i = psi_i(h(s, a, w/|w|))^T w (raw w); `heads` = the target heads if given."""
+        h = self.features(x, F.normalize(w, dim=0), a)
+        psi = torch.stack([head(h) for head in (heads or self.heads)])  # (heads, B, d)
+        if sfs:  # the SFs themselves, no recall: what Recall evaluates at every row of the chain
+            return psi
+        return tuple(p @ w for p in self.recall(self, psi, w, (x, a, w), {"heads": self.heads[: len(psi)]}))
+
+
+class Recall(nn.Module):
+    """Cross-attention recall (paper Appendix N, Fig. 6a): psi_k = `net` (sfs=True) with the parameters u_k, k = 1..K,
+    one vmapped functional_call over the chain's rows, as constants; d_k = LN(psi_k - psi_{k-1}), k = 2..K, no affine;
+    alpha = softmax_k((W_q w) . (W_k d_k) / sqrt(D)); psi_recalled = psi + gamma_v (g_12/C_1) sum_k alpha_k W_v d_k."""
+
+    def __init__(self, net, consolidation, feature_dim, attention_dim, gain, scale):
+        super().__init__()
+        self.query, self.key, self.value = (nn.Linear(feature_dim, n, bias=False)
+                                            for n in (attention_dim, attention_dim, feature_dim))  # W_q, W_k, W_v
+        self.gain, self.scale = nn.Parameter(torch.tensor(float(gain))), scale  # gamma_v (learned), g_12 / C_1
+        self.consolidation, self.version, self.alpha, params = consolidation, None, None, consolidation.params
+        self.flat = consolidation.live.repeat(consolidation.num_variables, 1)  # u_1..u_K in the params' dtype
+        self.rows = {name: col.view(len(col), *p.shape) for (name, _), col, p in zip(  # views into flat, by name
+            net.named_parameters(), self.flat.split([p.numel() for p in params], 1), params)}
+
+    def forward(self, net, psi, w, args, kwargs):
+        self.flat[0].copy_(self.consolidation.live)  # u_1; u_2..u_K once after each change (always in place)
+        if self.version != self.consolidation.hidden._version:
+            self.flat[1:].copy_(self.consolidation.hidden)
+            self.version = self.consolidation.hidden._version
+        chain = torch.func.vmap(lambda p: torch.func.functional_call(net, p, args, {**kwargs, "sfs": True}))(self.rows)
+        d = F.layer_norm(chain[1:] - chain[:-1], chain.shape[-1:])  # (K-1, ..., d)
+        alpha = torch.softmax(self.key(d) @ self.query(w) / self.query.out_features**0.5, dim=0)  # over k = 2..K
+        self.alpha = alpha.detach()  # logged as attention/u{k}
+        return psi + self.gain * self.scale * (alpha[..., None] * self.value(d)).sum(0)
+
+
+class Actor(nn.Module):
+    """Deterministic policy in [-1, 1] (the bodies' action space)."""
+
+    def __init__(self, in_dim, act_dim, hidden_dim):
+        super().__init__()
+        self.net = nn.Sequential(nn.Linear(in_dim, hidden_dim), nn.ReLU(), nn.Linear(hidden_dim, hidden_dim),
+                                 nn.ReLU(), nn.Linear(hidden_dim, act_dim), nn.Tanh())
+
+    def forward(self, x):
+        return self.net(x)
+
+
+def actor_input(x, w):
+    """The actor sees [obs, w/|w|] (w as a constant)."""
+    return torch.cat([x, F.normalize(w.detach(), dim=0).expand(len(x), -1)], 1)
+
+
+def td_target(data, target_actor, sf, target_heads, w, policy_noise, noise_clip):
+    """TD3's clipped double-Q target on Q = psi^T w (paper Eqs. 2 and 7), on the n-step return: the target SF heads
+    on the live feature net's h(s_{t+k}, a', w/|w|), a' = clip(pi'(s_{t+k}) + clip(eps, -c, c), -1, 1);
+    y = R^(k) + gamma^k min_i psi'_i^T w."""
+    with torch.no_grad():
+        clipped_noise = (torch.randn_like(data["actions"]) * policy_noise).clamp(-noise_clip, noise_clip)
+        next_actions = (target_actor(actor_input(data["next_obs"], w)) + clipped_noise).clamp(-1.0, 1.0)
+        qf1_next_target, qf2_next_target = sf(data["next_obs"], next_actions, w, target_heads)
+        min_qf_next_target = torch.min(qf1_next_target, qf2_next_target)
+        return data["returns"] + data["discounts"] * min_qf_next_target
+
+
+def update_sf(data, next_q_value, sf, w, q_optimizer, consolidation):
+    """L_psi (paper Eq. 6), 0.5 (y - psi_i(s, a, w)^T w)^2 for both heads: one Adam step on the feature-task net
+    and the SF heads; w is a constant here (input and readout)."""
+    qf1_a_values, qf2_a_values = sf(data["obs"], data["actions"], w.detach())
+    qf1_loss = 0.5 * F.mse_loss(qf1_a_values, next_q_value)
+    qf2_loss = 0.5 * F.mse_loss(qf2_a_values, next_q_value)
+    qf_loss = qf1_loss + qf2_loss
+
+    q_optimizer.zero_grad()
+    qf_loss.backward()
+    q_optimizer.step()
+    consolidation.step()  # Euler step, Eqs. 12-14, on [u_1^(t+1/2); u_2 .. u_K]: after the gradient step
+    return qf1_a_values.detach(), qf1_loss.detach(), qf2_loss.detach()
+
+
+def update_w(data, sf, actor, w, w_optimizer):
+    """L_w (paper Eq. 5), 0.5 (r_{t+1} - phi_bar(s_{t+1}, pi(s_{t+1}))^T w)^2 with phi_bar = h / |h| under a
+    stop-gradient: one Adam step on w only (s_{t+1} is the sampled step's next state, whose reward is r_{t+1})."""
+    with torch.no_grad():
+        next_obs_1 = data["next_obs_1"]
+        h = sf.features(next_obs_1, F.normalize(w, dim=0), actor(actor_input(next_obs_1, w)))
+        phi = F.normalize(h, dim=1)
+    reward_loss = 0.5 * ((data["rewards"] - phi @ w) ** 2).mean()
+    w_optimizer.zero_grad()
+    reward_loss.backward()
+    w_optimizer.step()
+    return reward_loss.detach()
+
+
+def update_actor(data, actor, sf, w, actor_optimizer):
+    """One Adam step of the actor on -Q_1(s, pi([s, w/|w|])) (the SF side's gradients are cleared before its step)."""
+    actor_loss = -sf(data["obs"], actor(actor_input(data["obs"], w)), w.detach(), sf.heads[:1])[0].mean()
+    actor_optimizer.zero_grad()
+    actor_loss.backward()
+    actor_optimizer.step()
+    return actor_loss.detach()
+
+
+def soft_update(net, target, tau):
+    with torch.no_grad():
+        for p, tp in zip(net.parameters(), target.parameters()):
+            tp.lerp_(p, tau)
+
+
+def evaluate(policy, eval_env, episodes):
+    """Mean return of `episodes` deterministic episodes (the eval env is held at the training drift)."""
+    returns = []
+    for _ in range(episodes):
+        obs, _ = eval_env.reset()
+        done, episode_return = False, 0.0
+        while not done:
+            obs, reward, terminated, truncated, _ = eval_env.step(policy(obs))
+            done, episode_return = terminated or truncated, episode_return + reward
+        returns.append(episode_return)
+    return float(np.mean(returns))
+
+
+def write_summary(path, summary):
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps(summary, indent=2, default=str))
+
+
+def save_checkpoint(path, state):
+    """torch.save to a temporary file, then an atomic rename: a crash mid-write keeps the previous checkpoint."""
+    tmp = path.with_name(path.name + ".tmp")
+    torch.save(state, tmp)
+    os.replace(tmp, path)
+
+
+def hms(seconds):
+    seconds = int(seconds)
+    return f"{seconds // 3600}:{seconds % 3600 // 60:02d}:{seconds % 60:02d}"
+
+
+class Progress:
+    """A progress line about every 10 s. Its rate (and the ETA) is measured over the last few minutes of the
+    current phase only: the random-action phase before learning starts runs many times faster than training."""
+
+    def __init__(self, total, learning_starts, step=0, interval=10.0):
+        self.total, self.learning_starts, self.interval, self.last = total, learning_starts, interval, time.time()
+        self.marks = deque([(self.last, step)], maxlen=30)  # (time, step), one per line: ~5 minutes
+
+    def line(self, step, last_return, now):
+        learning = step > self.learning_starts
+        if self.marks and (self.marks[0][1] > self.learning_starts) != learning:
+            self.marks.clear()  # a new phase: its rate starts from here
+        self.marks.append((now, step))
+        (t0, s0), episode = self.marks[0], "-" if last_return is None else f"{last_return:.1f}"
+        rate = (step - s0) / (now - t0) if now > t0 else None
+        if rate is None or rate <= 0:
+            sps, eta = "-", "ETA -"
+        elif learning:
+            sps, eta = f"{rate:.0f}", f"ETA {hms((self.total - step) / rate)}"
+        else:
+            sps, eta = f"{rate:.0f}", f"learning starts in {hms((self.learning_starts - step) / rate)}"
+        return (f"{step}/{self.total} ({100 * step / self.total:.1f}%) SPS {sps} {eta} "
+                f"last episodic return {episode}")
+
+    def __call__(self, step, last_return):
+        now = time.time()
+        if now - self.last >= self.interval:
+            self.last = now
+            print(self.line(step, last_return, now), file=sys.stderr, flush=True)
+
+
+if __name__ == "__main__":
+    args = tyro.cli(Args)
+    checkpoint = None
+    if args.resume is not None:  # continue that run with its own arguments
+        run_dir = Path(args.resume)
+        finished = run_dir / "summary.json"
+        if finished.is_file() and json.loads(finished.read_text())["status"] == "ok":
+            fail(f"--resume {args.resume}: that run has already finished")
+        if not (run_dir / "checkpoint.pt").is_file():
+            fail(f"--resume {args.resume}: no checkpoint.pt in that folder")
+        checkpoint = torch.load(run_dir / "checkpoint.pt", weights_only=False)
+        args = Args(**{**checkpoint["args"], "progress": args.progress, "resume": args.resume})
+    if args.total_timesteps is None:
+        args.total_timesteps = paper_budget(args.env_id)
+    if args.w_learning_rate is None:
+        args.w_learning_rate = paper_w_learning_rate(args.env_id)
+    try:
+        validate(args)
+    except ValueError as e:
+        fail(e)
+    if checkpoint:
+        run_name, run_dir = checkpoint["run_name"], Path(args.resume)
+    else:
+        run_name = f"{args.env_id}__{args.exp_name}__{args.seed}__{int(time.time())}"
+        run_dir = Path(args.runs_dir) / run_name
+    if args.track:
+        import wandb
+
+        wandb.init(project=args.wandb_project_name, entity=args.wandb_entity, sync_tensorboard=True,
+                   config=vars(args), name=run_name, id=run_name, resume="allow", save_code=True)
+    # a resumed run drops what the interrupted one logged after its checkpoint
+    writer = SummaryWriter(str(run_dir), purge_step=checkpoint["loop"]["global_step"] + 1 if checkpoint else None)
+    if not checkpoint:
+        writer.add_text("hyperparameters", "|param|value|\n|-|-|\n%s" % (
+            "\n".join([f"|{key}|{value}|" for key, value in vars(args).items()])))
+
+    random.seed(args.seed)
+    np.random.seed(args.seed)
+    torch.manual_seed(args.seed)
+    if args.torch_deterministic:
+        os.environ.setdefault("CUBLAS_WORKSPACE_CONFIG", ":4096:8")  # cuBLAS reproducibility; before CUDA starts
+    torch.backends.cudnn.deterministic = args.torch_deterministic
+    torch.use_deterministic_algorithms(args.torch_deterministic)
+    device = torch.device("cuda" if torch.cuda.is_available() and args.cuda else "cpu")
+
+    eval_steps, eval_returns, losses, status, error, env, eval_env = [], [], {}, "ok", None, None, None
+    global_step, n_updates, actor_loss, eval_time, last_return, start_step = 0, 0, None, 0.0, None, 0
+    reward_loss = None
+    start_time, stop_requested = time.time(), False
+
+    def request_stop(signum, frame):
+        global stop_requested
+        stop_requested = True
+        signal.signal(signal.SIGINT, signal.default_int_handler)  # a second Ctrl-C stops at once
+        print("\nstopping at the end of this episode (Ctrl-C again to stop now)", file=sys.stderr, flush=True)
+
+    signal.signal(signal.SIGINT, request_stop)
+    try:
+        env_kwargs = dict(a_max=args.a_max, episodes_per_change=args.episodes_per_change)
+        if args.drift_period is not None:
+            env_kwargs["period"] = args.drift_period
+        env = envs.make_env(args.env_id, args.drift, args.severity, args.seed, **env_kwargs)
+        eval_env = envs.make_env(args.env_id, args.drift, args.severity, args.seed + 100, **env_kwargs)
+        env.action_space.seed(args.seed)
+        obs_dim, act_dim = env.observation_space.shape[0], env.action_space.shape[0]
+
+        actor = Actor(obs_dim + args.feature_dim, act_dim, args.hidden_dim).to(device)
+        sf = SFNetwork(obs_dim, act_dim, args.feature_dim, args.hidden_dim).to(device)
+        w = nn.Parameter(torch.randn(args.feature_dim, device=device))  # reward weights, N(0, I)
+        target_actor, target_heads = copy.deepcopy(actor), copy.deepcopy(sf.heads)  # no target feature net
+        q_optimizer = optim.Adam(list(sf.parameters()), lr=args.learning_rate)
+        actor_optimizer = optim.Adam(list(actor.parameters()), lr=args.learning_rate)
+        w_optimizer = optim.Adam([w], lr=args.w_learning_rate)
+        consolidation = Consolidation(list(sf.parameters()), args.num_consolidation_variables, args.g12, args.c1,
+                                      args.consolidation_lr, backflow=False)  # the SF side; not w
+        sf.recall = Recall(sf, consolidation, args.feature_dim, args.attention_dim, args.attention_gain,
+                           args.g12 / args.c1).to(device)  # psi_recalled everywhere below: TD loss, target, actor
+        q_optimizer.add_param_group({"params": list(sf.recall.parameters())})  # trained by the TD loss (L_psi)
+        rb = ReplayBuffer(args.buffer_size, obs_dim, act_dim, args.n_step, args.gamma, args.seed)
+        stateful = dict(actor=actor, sf=sf, target_actor=target_actor, target_heads=target_heads,
+                        q_optimizer=q_optimizer, actor_optimizer=actor_optimizer, w_optimizer=w_optimizer, rb=rb)
+        stateful["consolidation"] = consolidation  # the whole chain, u_2..u_K included
+
+        def policy(obs):
+            with torch.no_grad():
+                return actor(actor_input(torch.as_tensor(obs, device=device)[None], w)).cpu().numpy()[0]
+
+        sizes = [f"hidden {args.hidden_dim}", f"batch {args.batch_size}"]
+        sizes.append(f"K {args.num_consolidation_variables}")
+        print(f"{args.exp_name}: {args.env_id}, drift {args.drift} ({args.severity}), seed {args.seed}, "
+              f"device {device}, {', '.join(sizes)}, {args.total_timesteps} steps; run folder {run_dir}",
+              file=sys.stderr, flush=True)
+        if device.type == "cpu" and max(args.hidden_dim, args.batch_size) >= 1024:  # the paper's sizes
+            x, a, tic = torch.ones(args.batch_size, obs_dim), torch.ones(args.batch_size, act_dim), time.time()
+            for _ in range(3):
+                torch.stack(sf(x, a, w.detach())).sum().backward()
+            sf.zero_grad()  # ~2 such timed passes an update (measured: humanoid, 2-core CPU)
+            updates = (args.total_timesteps - args.learning_starts) / args.train_frequency
+            estimate = (time.time() - tic) / 3 * 2 * updates
+            print(f"warning: paper-scale networks on the CPU: roughly {hms(estimate)} for {args.total_timesteps} "
+                  f"steps; for a CPU run try --hidden-dim 256 --batch-size 256 --total-timesteps 50000",
+                  file=sys.stderr)
+
+        if checkpoint:  # everything as it was at the end of the checkpoint's step; the env resets from there
+            for name, obj in stateful.items():
+                obj.load_state_dict(checkpoint[name])
+            w.data.copy_(checkpoint["w"])
+            env.unwrapped.load_state_dict(checkpoint["env"])
+            eval_env.unwrapped.load_state_dict(checkpoint["eval_env"])
+            (start_step, n_updates, actor_loss, last_return, eval_steps, eval_returns, losses, eval_time,
+             elapsed, reward_loss) = (checkpoint["loop"][k] for k in (
+                 "global_step", "n_updates", "actor_loss", "last_return", "eval_steps", "eval_returns", "losses",
+                 "eval_time", "elapsed", "reward_loss"))
+            start_time, rng = time.time() - elapsed, checkpoint["rng"]
+            random.setstate(rng["python"])
+            np.random.set_state(rng["numpy"])
+            torch.set_rng_state(rng["torch"])
+            if rng["cuda"] is not None:
+                torch.cuda.set_rng_state_all(rng["cuda"])
+            obs, info = env.reset()
+        else:
+            obs, info = env.reset(seed=args.seed)
+            eval_env.reset(seed=args.seed + 100)
+        every = args.checkpoint_frequency or math.inf  # a checkpoint at the first episode end after each multiple
+        next_checkpoint = (start_step // every + 1) * every
+        episode_return, episode_length, checkpoint_due = 0.0, 0, False
+        progress = Progress(args.total_timesteps, args.learning_starts, start_step)
+        for global_step in range(start_step + 1, args.total_timesteps + 1):
+            # ALGO LOGIC: put action logic here
+            if global_step <= args.learning_starts:
+                action = env.action_space.sample()
+            else:
+                with torch.no_grad():
+                    action = actor(actor_input(torch.as_tensor(obs, device=device)[None], w))[0]
+                    action += torch.normal(0.0, args.exploration_noise, size=action.shape, device=device)
+                    action = action.clamp(-1.0, 1.0).cpu().numpy()
+
+            next_obs, reward, terminated, truncated, info = env.step(action)
+            rb.add(obs, next_obs, action, reward, terminated, truncated)
+            obs, episode_return, episode_length = next_obs, episode_return + reward, episode_length + 1
+            if terminated or truncated:
+                if not args.progress:
+                    print(f"global_step={global_step}, episodic_return={episode_return:.1f}")
+                writer.add_scalar("charts/episodic_return", episode_return, global_step)
+                writer.add_scalar("charts/episodic_length", episode_length, global_step)
+                writer.add_scalar("drift/value", info["drift"], global_step)
+                last_return, episode_return, episode_length = episode_return, 0.0, 0
+                checkpoint_due = stop_requested or global_step >= next_checkpoint
+                if checkpoint_due:
+                    env_state = env.unwrapped.state_dict()  # before the reset: a resumed run resets from here
+                obs, info = env.reset()
+            elif global_step % 100 == 0:
+                writer.add_scalar("drift/value", info["drift"], global_step)
+
+            # ALGO LOGIC: training.
+            if global_step > args.learning_starts and global_step % args.train_frequency == 0:
+                data = {k: torch.as_tensor(v, device=device) for k, v in rb.sample(args.batch_size).items()}
+                n_updates += 1
+                next_q_value = td_target(data, target_actor, sf, target_heads, w.detach(), args.policy_noise,
+                                         args.noise_clip)
+                qf1_a_values, qf1_loss, qf2_loss = update_sf(data, next_q_value, sf, w, q_optimizer, consolidation)
+                attention = sf.recall.alpha  # (K-1, 2, B): alpha of the TD loss's minibatch (s_t, a_t), both heads
+                if global_step % args.w_train_frequency == 0:
+                    reward_loss = update_w(data, sf, actor, w, w_optimizer)
+
+                if n_updates % args.policy_frequency == 0:
+                    actor_loss = update_actor(data, actor, sf, w, actor_optimizer)
+                    soft_update(actor, target_actor, args.tau)
+                    soft_update(sf.heads, target_heads, args.tau)
+
+                if n_updates % 100 == 0:
+                    logged = {"losses/qf1_values": qf1_a_values.mean(), "losses/qf1_loss": qf1_loss,
+                              "losses/qf2_loss": qf2_loss, "losses/qf_loss": (qf1_loss + qf2_loss) / 2.0}
+                    if actor_loss is not None:
+                        logged["losses/actor_loss"] = actor_loss
+                    if reward_loss is not None:
+                        logged["losses/reward_loss"] = reward_loss
+                    logged["sf/w_norm"] = w.detach().norm()
+                    logged.update({f"consolidation/u{k}_distance": d
+                                   for k, d in enumerate(consolidation.distances(), 2)})
+                    logged.update({f"attention/u{k}": p for k, p in enumerate(attention.flatten(1).mean(1), 2)})
+                    logged["attention/gain"] = sf.recall.gain.detach()
+                    for tag, value in logged.items():
+                        if not torch.isfinite(value):
+                            raise RuntimeError(f"non-finite {tag} at step {global_step}: {value.item()}")
+                        losses[tag] = value.item()
+                        writer.add_scalar(tag, losses[tag], global_step)
+                    sps = int(global_step / (time.time() - start_time - eval_time))
+                    writer.add_scalar("charts/SPS", sps, global_step)
+
+            if global_step % args.eval_frequency == 0 or global_step == args.total_timesteps:
+                eval_start = time.time()
+                envs.match_drift(eval_env, env)
+                eval_returns.append(evaluate(policy, eval_env, args.eval_episodes))
+                eval_steps.append(global_step)
+                writer.add_scalar("eval/episodic_return", eval_returns[-1], global_step)
+                writer.add_scalar("eval/auc", float(np.trapezoid(eval_returns, eval_steps)), global_step)
+                eval_time += time.time() - eval_start
+
+            if checkpoint_due:  # the end of a step at which an episode ended: a resumed run continues from here
+                writer.flush()  # what was logged up to here is kept; a resumed run purges only later steps
+                save_checkpoint(run_dir / "checkpoint.pt", dict(
+                    args=dataclasses.asdict(args), run_name=run_name,
+                    **{name: obj.state_dict() for name, obj in stateful.items()},
+                    env=env_state, eval_env=eval_env.unwrapped.state_dict(), w=w.detach().clone(),
+                    rng=dict(python=random.getstate(), numpy=np.random.get_state(), torch=torch.get_rng_state(),
+                             cuda=torch.cuda.get_rng_state_all() if device.type == "cuda" else None),
+                    loop=dict(global_step=global_step, n_updates=n_updates, actor_loss=actor_loss,
+                              reward_loss=reward_loss,
+                              last_return=last_return, eval_steps=eval_steps, eval_returns=eval_returns, losses=losses,
+                              eval_time=eval_time, elapsed=time.time() - start_time)))
+                next_checkpoint = (global_step // every + 1) * every
+                checkpoint_due = False
+                if stop_requested:
+                    status = "interrupted"
+                    break
+            if args.progress:
+                progress(global_step, last_return)
+
+        if args.save_model and status == "ok":  # the live parameters (a copy: no view into anything larger)
+            model = {name: {k: v.clone() for k, v in net.state_dict().items()}
+                     for name, net in (("actor", actor), ("sf", sf))}
+            model["w"] = w.detach().clone()
+            torch.save(model, run_dir / f"{args.exp_name}.pt")
+            print(f"model saved to {run_dir / f'{args.exp_name}.pt'}", file=sys.stderr)
+    except KeyboardInterrupt:  # a second Ctrl-C: stop now; the last checkpoint (if any) stays
+        status = "interrupted"
+    except BaseException as e:
+        status, error = "failed", f"{type(e).__name__}: {e}"
+        raise
+    finally:
+        wall_time = time.time() - start_time
+        write_summary(run_dir / "summary.json", dict(
+            status=status, error=error, final_eval_return=eval_returns[-1] if eval_returns else None,
+            auc=float(np.trapezoid(eval_returns, eval_steps)) if eval_returns else None,
+            sps=global_step / max(wall_time - eval_time, 1e-9), wall_time_s=wall_time, eval_time_s=eval_time,
+            global_step=global_step, n_updates=n_updates, device=str(device), losses=losses,
+            physics_errors=env.unwrapped.physics_errors if env else 0,
+            eval_physics_errors=eval_env.unwrapped.physics_errors if eval_env else 0,
+            eval_steps=eval_steps, eval_returns=eval_returns, args=dataclasses.asdict(args)))
+        writer.close()
+        for opened in (env, eval_env):
+            if opened is not None:
+                opened.close()
+    if status == "interrupted":
+        where = (f"resume with: python {sys.argv[0]} --resume {run_dir}" if (run_dir / "checkpoint.pt").is_file()
+                 else "no checkpoint was written yet")
+        print(f"interrupted at step {global_step}; {where}", file=sys.stderr)
+        sys.exit(130)
+    (run_dir / "checkpoint.pt").unlink(missing_ok=True)  # finished: nothing to resume
+    final = "-" if not eval_returns else f"{eval_returns[-1]:.1f}"
+    print(f"done: final eval return {final}; summary in {run_dir / 'summary.json'}", file=sys.stderr)

@@ -1,0 +1,295 @@
+"""Tests of cross-attention recall: algorithms/sf_sc_xattn.py and dqn_sf_sc_xattn.py (docs/xattn.md).
+
+The recall (paper Appendix N) is checked in-process on tiny networks against a hand computation in which every
+psi_k comes from a network of its own loaded with the row u_k; which parameters the TD loss trains; the gain at 0
+giving the SC script's numbers; the cached fp32 rows following the chain. The `slow` tests run both scripts as a
+user runs them (one drift kind each), and one killed run resumed against its uninterrupted twin.
+"""
+import copy
+import math
+import time
+
+import pytest
+import torch
+import torch.nn.functional as F
+from test_continuous import assert_same, batch, params
+from test_fourrooms_agents import ACTIONS, B, OBS, tiny_batch
+from util import load_script, run_dirs, run_script, scalars, start_script, summary
+
+from consolidation import Consolidation
+
+K, D = 4, 5  # a short chain; D unlike the SF dimension, so that a mixed-up projection fails
+CONTINUOUS, FOURROOMS = "sf_sc_xattn", "dqn_sf_sc_xattn"
+
+
+@pytest.fixture(scope="module")
+def xc():
+    return load_script(CONTINUOUS)
+
+
+@pytest.fixture(scope="module")
+def xf():
+    return load_script(FOURROOMS)
+
+
+def build(module, gain=1.0, seed=0, attention_seed=1):
+    """A tiny SF network with a K-variable chain (no backflow) whose slow rows differ from u_1, and its Recall.
+    The same seeds give the same numbers, so two calls make a net and its hand-checked twin."""
+    torch.manual_seed(seed)
+    if module.__name__.endswith(FOURROOMS):
+        net, d = module.SFNetwork(OBS, ACTIONS, 8, 16), 8
+        w = torch.nn.Parameter(F.normalize(torch.rand(8), dim=0))
+    else:
+        net, d = module.SFNetwork(3, 2, 4, 8), 4
+        w = torch.nn.Parameter(torch.randn(4))
+    cons = Consolidation(list(net.parameters()), K, backflow=False)
+    g = torch.Generator().manual_seed(seed + 7)
+    cons.hidden.add_(0.3 * torch.randn(cons.hidden.shape, generator=g, dtype=torch.float64))
+    torch.manual_seed(attention_seed)
+    net.recall = module.Recall(net, cons, d, D, gain, 0.125 / 2.0)
+    return net, w, cons
+
+
+def inputs(module, seed=0):
+    """(args of the net, the base's kwargs) for a minibatch of either family."""
+    if module.__name__.endswith(FOURROOMS):
+        data = tiny_batch(module, seed)
+        return data, (data.observations,)
+    data = batch(seed=seed)
+    return data, (data["obs"], data["actions"])
+
+
+def row_net(module, net, cons, k):
+    """A plain copy of the SF network holding row u_k of the chain (k = 0: u_1), loaded parameter by parameter."""
+    other = copy.deepcopy(net)
+    del other.recall
+    flat = cons.rows()[k].float()
+    torch.nn.utils.vector_to_parameters(flat, other.parameters())
+    return other
+
+
+def hand_recall(module, net, cons, w, args, psi):
+    """psi_recalled by hand: psi_k from a network per row, LN without affine, softmax over k = 2..K."""
+    chain = torch.stack([row_net(module, net, cons, k)(*args, w, sfs=True) for k in range(K)])
+    d = chain[1:] - chain[:-1]
+    d = (d - d.mean(-1, keepdim=True)) / torch.sqrt(d.var(-1, unbiased=False, keepdim=True) + 1e-5)
+    r = net.recall
+    scores = torch.einsum("k...e,e->k...", d @ r.key.weight.T, r.query.weight @ w) / math.sqrt(D)
+    alpha = torch.softmax(scores, dim=0)
+    return psi + r.gain * (0.125 / 2.0) * (alpha[..., None] * (d @ r.value.weight.T)).sum(0), alpha
+
+
+@pytest.mark.parametrize("name", [CONTINUOUS, FOURROOMS])
+def test_recall_equals_the_hand_computation_with_a_network_per_row(name):
+    """The one vmapped call over the chain's rows gives each row's own network's SFs, and the recall formula."""
+    module = load_script(name)
+    net, w, cons = build(module)
+    _, args = inputs(module)
+    with torch.no_grad():
+        q = net(*args, w)
+        psi = net(*args, w, sfs=True)
+        expected, alpha = hand_recall(module, net, cons, w, args, psi)
+    if name == CONTINUOUS:
+        torch.testing.assert_close(torch.stack(q), expected @ w)
+    else:
+        torch.testing.assert_close(q, expected @ w)
+    torch.testing.assert_close(net.recall.alpha, alpha)
+    assert (expected - psi).abs().max() > 1e-3  # the recall term is not negligible here: the check means something
+
+
+@pytest.mark.parametrize("name", [CONTINUOUS, FOURROOMS])
+def test_probabilities_sum_to_one_over_the_slow_variables(name):
+    module = load_script(name)
+    net, w, _ = build(module)
+    _, args = inputs(module)
+    with torch.no_grad():
+        net(*args, w)
+    alpha = net.recall.alpha
+    assert alpha.shape == ((K - 1, 2, 6) if name == CONTINUOUS else (K - 1, B, ACTIONS))
+    torch.testing.assert_close(alpha.sum(0), torch.ones(alpha.shape[1:]))
+    assert (alpha > 0).all() and alpha.std() > 1e-3  # the rows differ: not a uniform attention
+
+
+@pytest.mark.parametrize("name, base", [(CONTINUOUS, "sf_sc"), (FOURROOMS, "dqn_sf_sc")])
+def test_gain_zero_gives_the_sc_scripts_q_values(name, base):
+    """gamma_v = 0: psi_recalled = psi_1, so Q is the SC script's, bit for bit (live heads, target heads, head 1)."""
+    module, base_module = load_script(name), load_script(base)
+    net, w, _ = build(module, gain=0.0)
+    torch.manual_seed(0)
+    if name == CONTINUOUS:
+        plain = base_module.SFNetwork(3, 2, 4, 8)
+        plain.load_state_dict({k: v for k, v in net.state_dict().items() if not k.startswith("recall.")})
+        data, target_heads = batch(), copy.deepcopy(plain.heads)
+        for heads in (None, target_heads, net.heads[:1]):
+            ours = net(data["obs"], data["actions"], w.detach(), heads)
+            theirs = plain(data["obs"], data["actions"], w.detach(), plain.heads[:1] if heads is not None and len(
+                heads) == 1 else heads)
+            assert_same(ours, theirs)
+    else:
+        plain = base_module.SFNetwork(OBS, ACTIONS, 8, 16)
+        plain.load_state_dict({k: v for k, v in net.state_dict().items() if not k.startswith("recall.")})
+        data = tiny_batch(module, 0)
+        assert torch.equal(net(data.observations, w.detach()), plain(data.observations, w.detach()))
+
+
+def test_td_loss_trains_the_attention_and_u1_only_through_the_additive_path(xc):
+    """One update_sf of the continuous script against a twin stepped by hand: W_q, W_k, W_v and the gain get
+    gradients and Adam steps; u_1's gradient is the one with the recall term held constant (no gradient through
+    the slow SFs or the keys); the chain's rows carry no gradient; no backflow: u_1 is the Adam step alone."""
+    net, w, cons = build(xc)
+    twin, twin_w, twin_cons = build(xc)
+    opt = torch.optim.Adam(list(net.parameters())[: len(cons.params)], lr=1e-2)
+    opt.add_param_group({"params": list(net.recall.parameters())})
+    twin_opt = torch.optim.Adam(list(twin.parameters())[: len(twin_cons.params)], lr=1e-2)
+    twin_opt.add_param_group({"params": list(twin.recall.parameters())})
+    data, y = batch(), torch.randn(6)
+    xc.update_sf(data, y, net, w, opt, cons)
+
+    sf_params, attention = twin_opt.param_groups[0]["params"], list(twin.recall.parameters())
+    q = twin(data["obs"], data["actions"], twin_w.detach())
+    psi = twin(data["obs"], data["actions"], twin_w.detach(), sfs=True)
+    held = [p @ twin_w.detach() + (qi - p @ twin_w.detach()).detach() for p, qi in zip(psi, q)]  # recall constant
+    loss = sum(0.5 * F.mse_loss(qi, y) for qi in q)
+    grads = torch.autograd.grad(loss, sf_params + attention, retain_graph=True)
+    held_grads = torch.autograd.grad(sum(0.5 * F.mse_loss(qi, y) for qi in held), sf_params)
+    for g, h in zip(grads, held_grads):
+        torch.testing.assert_close(g, h, rtol=1e-5, atol=1e-7)
+    assert all(g.abs().sum() > 0 for g in grads[len(sf_params):]), "W_q, W_k, W_v and the gain all learn"
+    assert not twin.recall.flat.requires_grad and all(not r.requires_grad for r in twin.recall.rows.values())
+
+    twin_opt.zero_grad()
+    loss.backward()
+    twin_opt.step()
+    for p, g in zip(net.recall.parameters(), grads[len(sf_params):]):
+        assert p.grad is not None and torch.equal(p.grad, g)
+    assert_same(params(net), params(twin))  # u_1 and the attention: the Adam step, no pull of u_2 on u_1
+    twin_cons.step()
+    assert torch.equal(cons.rows(), twin_cons.rows())  # then the chain step, forward flow and leak only
+
+
+def test_actions_get_the_gradient_through_the_slow_sfs_too(xc):
+    """The actor's gradient dQ_1/da runs through psi_1 and through the recall term (the slow SFs at (s, pi(s)))."""
+    grads = []
+    for gain in (0.0, 1.0):
+        net, w, _ = build(xc, gain=gain)
+        data = batch()
+        a = data["actions"].clone().requires_grad_()
+        net(data["obs"], a, w.detach(), net.heads[:1])[0].sum().backward()
+        grads.append(a.grad)
+    assert (grads[0] - grads[1]).abs().max() > 1e-6
+
+
+@pytest.mark.parametrize("name", [CONTINUOUS, FOURROOMS])
+def test_cached_rows_follow_the_chain(name):
+    """The fp32 rows are refreshed after a gradient step of u_1, a chain step and a load_state_dict: the recall
+    then equals that of a Recall built afresh on the same chain."""
+    module = load_script(name)
+    net, w, cons = build(module)
+    _, args = inputs(module)
+    state = cons.state_dict()
+
+    def fresh():
+        other = copy.deepcopy(net)
+        del other.recall
+        other.recall = copy.deepcopy(net.recall)  # the same weights, its consolidation a copy: ...
+        other.recall.consolidation, other.recall.version = cons, None  # ... pointed back at this chain
+        other.recall.flat = cons.live.repeat(K, 1)
+        other.recall.rows = {n: c.view(K, *p.shape) for (n, _), c, p in zip(
+            list(net.named_parameters())[: len(cons.params)], other.recall.flat.split(
+                [p.numel() for p in cons.params], 1), cons.params)}
+        return other(*args, w.detach())
+
+    with torch.no_grad():
+        net(*args, w.detach())  # fills the cache
+        for change in ("gradient", "step", "load"):
+            if change == "gradient":
+                for p in net.parameters():
+                    p.add_(0.1)
+            elif change == "step":
+                for _ in range(3):
+                    cons.step()
+            else:
+                cons.load_state_dict(state)
+            ours = net(*args, w.detach())
+            assert_same(ours if name == FOURROOMS else list(ours), fresh() if name == FOURROOMS else list(fresh()))
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# The scripts, run as a user runs them
+# ---------------------------------------------------------------------------------------------------------------
+BODIES = ["--env-id", "cheetah", "--total-timesteps", "1100", "--learning-starts", "500", "--batch-size", "16",
+          "--hidden-dim", "16", "--buffer-size", "2000", "--eval-frequency", "1100", "--eval-episodes", "1",
+          "--drift-period", "4000", "--episodes-per-change", "1", "--no-progress", "--seed", "3",
+          "--drift", "periodic"]  # 300 updates: losses logged at 100, 200, 300
+ROOMS = ["--total-timesteps", "260", "--steps-per-task", "130", "--learning-starts", "50", "--train-frequency", "2",
+         "--batch-size", "4", "--buffer-size", "500", "--eval-frequency", "100", "--eval-steps", "20",
+         "--obs-size", "8", "--max-episode-steps", "40", "--checkpoint-frequency", "100", "--no-progress",
+         "--drift", "ou"]  # 105 updates; checkpoints at the first episode end after 100 and 200
+SLOW_TAGS = {f"attention/u{k}" for k in range(2, 10)} | {"attention/gain"} | {
+    f"consolidation/u{k}_distance" for k in range(2, 10)}
+_RUNS = {}
+
+
+def smoke(tmp_path_factory):
+    """Both scripts once, side by side (cached for the module): {script: (status, output, run folder)}."""
+    if not _RUNS:
+        root = tmp_path_factory.mktemp("xattn")
+        runs = {CONTINUOUS: BODIES, FOURROOMS: ROOMS}
+        processes = {name: start_script(name, args, root / name) for name, args in runs.items()}
+        for name, process in processes.items():
+            output, _ = process.communicate(timeout=600)
+            (run,) = run_dirs(root / name)
+            _RUNS[name] = (process.returncode, output, run)
+    return _RUNS
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name", [CONTINUOUS, FOURROOMS])
+def test_smoke_run(name, tmp_path_factory):
+    """Exit 0; every TB scalar (attention/u2..u9 and the gain among them) and summary number present and finite."""
+    status, output, run = smoke(tmp_path_factory)[name]
+    assert status == 0, output[-3000:]
+    assert "Traceback" not in output and output.rstrip().splitlines()[-1].startswith("done: final eval return")
+    result = summary(run)
+    assert result["status"] == "ok" and result["global_step"] == (1100 if name == CONTINUOUS else 260)
+    for key in ("final_eval_return", "auc", "sps", "wall_time_s"):
+        assert math.isfinite(result[key]), key
+    assert SLOW_TAGS <= set(result["losses"]) and all(map(math.isfinite, result["losses"].values()))
+    tags = scalars(run)
+    assert SLOW_TAGS | {"losses/reward_loss", "sf/w_norm", "eval/episodic_return", "drift/value"} <= set(tags)
+    for tag, values in tags.items():
+        assert values and all(math.isfinite(v) for _, v in values), tag
+    last = [tags[f"attention/u{k}"][-1][1] for k in range(2, 10)]
+    assert sum(last) == pytest.approx(1.0, abs=1e-5) and min(last) > 0
+    assert result["args"]["drift"] == ("periodic" if name == CONTINUOUS else "ou")
+
+
+@pytest.mark.slow
+def test_killed_run_resumes_to_the_same_numbers(tmp_path_factory, tmp_path):
+    """dqn_sf_sc_xattn.py killed after its first checkpoint and resumed ends with the uninterrupted run's numbers
+    and curves (attention/u{k} included); the checkpoint holds the attention weights and gain, the target's copy
+    and the optimizer's attention group."""
+    reference = smoke(tmp_path_factory)[FOURROOMS][2]
+    process = start_script(FOURROOMS, ROOMS, tmp_path)
+    start = time.time()
+    while not (run_dirs(tmp_path) and (run_dirs(tmp_path)[0] / "checkpoint.pt").exists()):
+        assert process.poll() is None and time.time() - start < 300, process.communicate()[0][-3000:]
+        time.sleep(0.02)
+    (run,) = run_dirs(tmp_path)
+    process.kill()
+    process.communicate()
+    checkpoint = torch.load(run / "checkpoint.pt", weights_only=False)
+    assert checkpoint["loop"]["global_step"] < 260
+    for net in ("sf_network", "target_network"):
+        assert {"recall.query.weight", "recall.key.weight", "recall.value.weight", "recall.gain"} <= set(
+            checkpoint[net])
+    assert len(checkpoint["optimizer"]["param_groups"]) == 2
+    proc, _ = run_script(FOURROOMS, ["--resume", run], tmp_path / "elsewhere", timeout=600)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    first, second = summary(run), summary(reference)
+    for key in ("final_eval_return", "auc", "global_step", "n_updates", "eval_steps", "eval_returns", "losses"):
+        assert first[key] == second[key], key
+    tags, reference_tags = scalars(run), scalars(reference)
+    for tag in reference_tags:
+        if tag != "charts/SPS":
+            assert tags[tag] == reference_tags[tag], tag
