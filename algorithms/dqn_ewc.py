@@ -357,12 +357,19 @@ class EWC:
         return step % self.interval == 0  # env step `step` updates the Fisher
 
     def penalty(self):
-        """(lambda / 2) sum_i F_i (theta_i - theta*_i)^2 at the live parameters; gradient lambda F (theta - theta*)."""
+        """(lambda / 2) sum_i F_i (theta_i - theta*_i)^2 at the live parameters (logged; its gradient is below)."""
         return 0.5 * self.lam * (self.fisher * (nn.utils.parameters_to_vector(self.params) - self.anchor) ** 2).sum()
 
     @torch.no_grad()
+    def add_penalty_grad(self):
+        """p.grad += lambda F (theta - theta*): the penalty's gradient, one pass a parameter (autograd: 4x the time)."""
+        sizes = [p.numel() for p in self.params]
+        for p, f, a in zip(self.params, self.fisher.split(sizes), self.anchor.split(sizes)):
+            p.grad.addcmul_(f.view_as(p), p - a.view_as(p), value=self.lam)
+
+    @torch.no_grad()
     def update_fisher(self, grads):
-        """F <- decay F + g^2, theta* <- theta, as new tensors (a penalty built before keeps its own F and anchor)."""
+        """F <- decay F + g^2, theta* <- theta (the parameters g was taken at)."""
         g = nn.utils.parameters_to_vector(grads)
         self.fisher, self.anchor = self.decay * self.fisher + g * g, nn.utils.parameters_to_vector(self.params)
 
@@ -386,13 +393,13 @@ def update_q(data, next_q_value, q_network, optimizer, ewc, step):
     """One Adam step on the TD loss 0.5 (y - Q(s_t, a_t))^2 (paper Eq. 6's convention, with Q in place of psi^T w)."""
     old_val = q_network(data.observations).gather(1, data.actions[:, None]).squeeze(1)
     loss = 0.5 * F.mse_loss(old_val, next_q_value)
-    penalty = ewc.penalty()  # with the F and anchor of before this update
 
     optimizer.zero_grad()
     loss.backward()
-    if ewc.due(step):  # g: the TD loss's own gradient at theta_t, before the step; theta* <- theta_t
-        ewc.update_fisher([p.grad for p in ewc.params])
-    penalty.backward()  # the TD gradient plus lambda F (theta - theta*): the gradient of L_TD + penalty
+    g = [p.grad.clone() for p in ewc.params] if ewc.due(step) else None  # the TD loss's own gradient at theta_t
+    ewc.add_penalty_grad()  # with the F and anchor of before this update: p.grad is now that of L_TD + penalty
+    if g is not None:
+        ewc.update_fisher(g)  # F <- gamma F + g^2, theta* <- theta_t: g and theta* from before the step
     optimizer.step()
     return old_val.detach(), loss.detach()
 

@@ -7,7 +7,6 @@ on cloned networks. The `slow` tests run the scripts as a user runs them, at tin
 under another drift kind, one same-seed rerun, and a resume after SIGKILL per family from a checkpoint taken
 after the first Fisher update.
 """
-import copy
 import inspect
 import math
 import time
@@ -15,7 +14,7 @@ import time
 import pytest
 import torch
 import torch.nn.functional as F
-from test_continuous import BASE_TAGS, SF_TAGS, TINY, assert_same_run, batch, params, sf_nets, td3_nets
+from test_continuous import BASE_TAGS, SF_TAGS, TINY, assert_same_run, batch, sf_nets, td3_nets
 from test_continuous import SUMMARY_KEYS as BODIES_KEYS
 from test_fourrooms_agents import B, expected_tags, flags, side_by_side, tiny_batch, tiny_q, tiny_sf
 from test_fourrooms_agents import SUMMARY_KEYS as FOURROOMS_KEYS
@@ -67,6 +66,10 @@ def test_penalty_is_zero_at_the_anchor_and_its_gradient_is_lambda_f_delta(module
     penalty.backward()
     torch.testing.assert_close(a.grad, torch.tensor([0.25, 0.0]))
     torch.testing.assert_close(b.grad, torch.tensor([[-8.0]]))
+    a.grad, b.grad = torch.tensor([1.0, 1.0]), torch.tensor([[1.0]])  # the scripts' path: added to the TD gradient
+    ewc.add_penalty_grad()
+    torch.testing.assert_close(a.grad, torch.tensor([1.25, 1.0]))
+    torch.testing.assert_close(b.grad, torch.tensor([[-7.0]]))
 
 
 def test_fisher_is_taken_exactly_every_interval_steps_and_decays_by_gamma(modules):
@@ -84,7 +87,7 @@ def test_fisher_is_taken_exactly_every_interval_steps_and_decays_by_gamma(module
     assert ewc.anchor.data_ptr() != p.data_ptr()  # a copy: the anchor stays when theta moves
 
 
-def test_state_dict_round_trip_and_a_penalty_keeps_its_own_fisher(modules):
+def test_state_dict_round_trip(modules):
     module = modules["sf_ewc"]
     p = torch.nn.Parameter(torch.tensor([1.0, -1.0]))
     ewc = module.EWC([p], lam=4.0, interval=2, decay=0.9)
@@ -94,11 +97,9 @@ def test_state_dict_round_trip_and_a_penalty_keeps_its_own_fisher(modules):
     other = module.EWC([p], lam=4.0, interval=2, decay=0.9)
     other.load_state_dict(ewc.state_dict())
     assert other.penalty().item() == ewc.penalty().item() == pytest.approx(2.0 * (0.25 + 9 * 0.25))
-    penalty = ewc.penalty()
-    ewc.update_fisher([torch.tensor([5.0, 5.0])])  # after the penalty was built: its backward uses the old F
-    penalty.backward()
-    torch.testing.assert_close(p.grad, 4.0 * torch.tensor([1.0, 9.0]) * 0.5)
-    torch.testing.assert_close(other.fisher, torch.tensor([1.0, 9.0]))  # the loaded copy is not a view
+    ewc.update_fisher([torch.tensor([5.0, 5.0])])
+    torch.testing.assert_close(other.fisher, torch.tensor([1.0, 9.0]))  # the loaded copy is its own
+    torch.testing.assert_close(other.anchor, torch.tensor([1.0, -1.0]))
 
 
 # ---------------------------------------------------------------------------------------------------------------

@@ -17,10 +17,10 @@ EDITABLE = {  # (base, sibling): the base lines (by a piece of their text) that 
     ("sf.py", "sf_sc.py"): ("def update_sf(", "= update_sf("),
     ("dqn.py", "dqn_sc.py"): ("def update_q(", "= update_q("),
     ("dqn_sf.py", "dqn_sf_sc.py"): ("def update_sf(", "= update_sf("),
-    ("td3.py", "td3_ewc.py"): ("def update_critics(", "= update_critics(", 64),  # the EWC class: ~30 lines
-    ("sf.py", "sf_ewc.py"): ("def update_sf(", "= update_sf(", 64),
-    ("dqn.py", "dqn_ewc.py"): ("def update_q(", "= update_q(", 64),
-    ("dqn_sf.py", "dqn_sf_ewc.py"): ("def update_sf(", "= update_sf(", 64),
+    ("td3.py", "td3_ewc.py"): ("def update_critics(", "= update_critics(", 71),  # the EWC class: 37 lines
+    ("sf.py", "sf_ewc.py"): ("def update_sf(", "= update_sf(", 71),
+    ("dqn.py", "dqn_ewc.py"): ("def update_q(", "= update_q(", 71),
+    ("dqn_sf.py", "dqn_sf_ewc.py"): ("def update_sf(", "= update_sf(", 71),
     ("td3.py", "td3_plast.py"): (60,),  # no base line edited; InjectedHead and inject(): ~25 lines
     ("dqn.py", "dqn_plast.py"): (60,),
     ("td3.py", "td3_cbp.py"): (64,),  # the ContinualBackprop class: ~36 lines; no base line edited
@@ -59,7 +59,7 @@ def test_sc_script_is_its_base_plus_the_method(base, method):
     limit = next((n for n in EDITABLE[base, method] if isinstance(n, int)), MAX_CHANGED_LINES)
     assert len(removed) + len(added) <= limit, f"diff {base} {method}: {len(removed) + len(added)} lines"
     added_text = "\n".join(text for _, text in added)
-    marks = ("class EWC:", "penalty.backward()") if "_ewc" in method else ("Consolidation(", "consolidation.step()")
+    marks = ("class EWC:", "ewc.add_penalty_grad()") if "_ewc" in method else ("Consolidation(", "consolidation.step()")
     marks = ("class InjectedHead(", "inject(networks)") if "_plast" in method else marks
     marks = ("class ContinualBackprop:", "cbp.step(") if "_cbp" in method else marks
     marks = ("class Recall(", "torch.func.vmap(", "backflow=False") if "_xattn" in method else marks
