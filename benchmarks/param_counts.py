@@ -63,8 +63,9 @@ def count(module, obs_dim, act_dim, hidden):
             side = [module.QNetwork(obs_dim, act_dim, hidden), module.QNetwork(obs_dim, act_dim, hidden)]
             extra = 0
         nets = [actor, *side]
-        if hasattr(module, "inject"):  # P-last: count after the injection of each network's last layer
-            module.inject([(net, copy.deepcopy(net), torch.optim.Adam(net.parameters())) for net in nets])
+        if hasattr(module, "inject"):  # P-last: count after the injection of the critics' (and actor's) last layers
+            injected = side + ([actor] if getattr(args, "inject_actor", True) else [])
+            module.inject([(net, copy.deepcopy(net), torch.optim.Adam(net.parameters())) for net in injected])
     params = [p for net in nets for p in net.parameters()]
     trainable = numel(p for p in params if p.requires_grad) + extra
     stored = numel(params) + extra
