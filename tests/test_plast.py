@@ -25,6 +25,15 @@ from test_fourrooms_agents import SUMMARY_KEYS as DQN_SUMMARY_KEYS
 from util import load_script, run_dirs, run_script, scalars, start_script, summary
 
 
+@pytest.fixture(scope="module", autouse=True)
+def one_thread():
+    """Tiny networks: one intra-op thread (two spin against each other on a loaded 2-core machine: 50x slower)."""
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)
+
+
 @pytest.fixture(scope="module")
 def td3():
     return load_script("td3_plast")
@@ -272,9 +281,8 @@ def test_dqn_after_injection_theta_and_theta2_stay_bit_identical_while_theta1_le
 # ---------------------------------------------------------------------------------------------------------------
 TD3_RUN = [*TINY, "--drift", "nonperiodic", "--injection-fraction", "0.4", "--checkpoint-frequency", "1000"]
 TD3_INJECTION = 800  # 0.4 * 2000; cheetah episodes end at 1000 and 2000: the checkpoint at 1000 is after it
-DQN_RUN = flags(total_timesteps=600, steps_per_task=300, max_episode_steps=50, eval_frequency=100, eval_steps=120)
-DQN_RUN += ["--drift", "ou"]
-DQN_INJECTION = 300  # 10M of 20M at paper scale: the end of the first segment
+DQN_RUN = flags(train_frequency=1) + ["--drift", "ou"]  # 350 updates: losses logged at steps 150, 250, 350
+DQN_INJECTION = 200  # 10M of 20M at paper scale: the end of the first segment
 
 
 @pytest.fixture(scope="module")
@@ -316,8 +324,8 @@ def test_dqn_plast_tiny_run(smoke):
     assert status == 0, output[-3000:]
     assert "Traceback" not in output and "nan" not in output
     result = summary(run)
-    assert DQN_SUMMARY_KEYS <= set(result) and result["status"] == "ok" and result["global_step"] == 600
-    assert result["eval_tasks"] == [1, 1, 1, 2, 2, 2]
+    assert DQN_SUMMARY_KEYS <= set(result) and result["status"] == "ok" and result["global_step"] == 400
+    assert result["eval_steps"] == [200, 400] and result["eval_tasks"] == [1, 2]
     for key in ("final_eval_return", "auc", "sps", "wall_time_s"):
         assert math.isfinite(result[key]), key
     assert all(map(math.isfinite, result["eval_returns"] + result["eval_lengths"] + list(result["losses"].values())))
