@@ -217,14 +217,14 @@ def test_cached_rows_follow_the_chain(name):
 # ---------------------------------------------------------------------------------------------------------------
 # The scripts, run as a user runs them
 # ---------------------------------------------------------------------------------------------------------------
-BODIES = ["--env-id", "cheetah", "--total-timesteps", "1100", "--learning-starts", "500", "--batch-size", "16",
-          "--hidden-dim", "16", "--buffer-size", "2000", "--eval-frequency", "1100", "--eval-episodes", "1",
+BODIES = ["--env-id", "cheetah", "--total-timesteps", "800", "--learning-starts", "500", "--batch-size", "16",
+          "--hidden-dim", "16", "--buffer-size", "1000", "--eval-frequency", "800", "--eval-episodes", "1",
           "--drift-period", "4000", "--episodes-per-change", "1", "--no-progress", "--seed", "3",
-          "--drift", "periodic"]  # 300 updates: losses logged at 100, 200, 300
-ROOMS = ["--total-timesteps", "260", "--steps-per-task", "130", "--learning-starts", "50", "--train-frequency", "2",
+          "--drift", "periodic"]  # 150 updates: losses logged at 100
+ROOMS = ["--total-timesteps", "160", "--steps-per-task", "80", "--learning-starts", "50", "--train-frequency", "1",
          "--batch-size", "4", "--buffer-size", "500", "--eval-frequency", "100", "--eval-steps", "20",
-         "--obs-size", "8", "--max-episode-steps", "40", "--checkpoint-frequency", "100", "--no-progress",
-         "--drift", "ou"]  # 105 updates; checkpoints at the first episode end after 100 and 200
+         "--obs-size", "8", "--max-episode-steps", "30", "--checkpoint-frequency", "50", "--no-progress",
+         "--drift", "ou"]  # 110 updates; a checkpoint at the first episode end after 50, 100 and 150
 SLOW_TAGS = {f"attention/u{k}" for k in range(2, 10)} | {"attention/gain"} | {
     f"consolidation/u{k}_distance" for k in range(2, 10)}
 _RUNS = {}
@@ -251,12 +251,13 @@ def test_smoke_run(name, tmp_path_factory):
     assert status == 0, output[-3000:]
     assert "Traceback" not in output and output.rstrip().splitlines()[-1].startswith("done: final eval return")
     result = summary(run)
-    assert result["status"] == "ok" and result["global_step"] == (1100 if name == CONTINUOUS else 260)
+    assert result["status"] == "ok" and result["global_step"] == (800 if name == CONTINUOUS else 160)
     for key in ("final_eval_return", "auc", "sps", "wall_time_s"):
         assert math.isfinite(result[key]), key
     assert SLOW_TAGS <= set(result["losses"]) and all(map(math.isfinite, result["losses"].values()))
     tags = scalars(run)
     assert SLOW_TAGS | {"losses/reward_loss", "sf/w_norm", "eval/episodic_return", "drift/value"} <= set(tags)
+    assert len(tags["attention/u9"]) == 1 and result["losses"]["attention/u9"] == tags["attention/u9"][-1][1]
     for tag, values in tags.items():
         assert values and all(math.isfinite(v) for _, v in values), tag
     last = [tags[f"attention/u{k}"][-1][1] for k in range(2, 10)]
@@ -279,7 +280,7 @@ def test_killed_run_resumes_to_the_same_numbers(tmp_path_factory, tmp_path):
     process.kill()
     process.communicate()
     checkpoint = torch.load(run / "checkpoint.pt", weights_only=False)
-    assert checkpoint["loop"]["global_step"] < 260
+    assert checkpoint["loop"]["global_step"] < 160
     for net in ("sf_network", "target_network"):
         assert {"recall.query.weight", "recall.key.weight", "recall.value.weight", "recall.gain"} <= set(
             checkpoint[net])
