@@ -8,6 +8,7 @@ maturity and a large replacement rate so that units are replaced within a few hu
 killed td3_cbp.py run from its checkpoint to the numbers of the uninterrupted one.
 """
 import copy
+import dataclasses
 import inspect
 import math
 
@@ -21,6 +22,15 @@ from test_fourrooms_agents import expected_tags, flags, side_by_side
 from util import load_script, run_dirs, run_script, scalars, start_script, summary
 
 CBP_TAGS = {"cbp/units_replaced", "cbp/utility_mean"}
+
+
+@pytest.fixture(scope="module", autouse=True)
+def one_thread():
+    """Tiny networks: one intra-op thread (two spin against each other on a loaded 2-core machine), restored after."""
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)
 
 
 @pytest.fixture(scope="module")
@@ -54,6 +64,17 @@ def adam_state(net, seed=1, steps=3):
         net(x).pow(2).mean().backward()
         opt.step()
     return opt
+
+
+@pytest.mark.parametrize("name", ["td3_cbp", "dqn_cbp"])
+def test_validate_refuses_cbp_values_that_cannot_work(name, td3_cbp, dqn_cbp):
+    module = td3_cbp if name == "td3_cbp" else dqn_cbp
+    args = module.Args(total_timesteps=10_000)
+    module.validate(args)  # the paper's values pass
+    for changes in (dict(cbp_replacement_rate=0.0), dict(cbp_replacement_rate=1.5), dict(cbp_maturity=-1),
+                    dict(cbp_decay=1.0), dict(cbp_decay=-0.1)):
+        with pytest.raises(ValueError, match="cbp"):
+            module.validate(dataclasses.replace(args, **changes))
 
 
 # ---------------------------------------------------------------------------------------------------------------
