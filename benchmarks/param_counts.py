@@ -122,8 +122,8 @@ def main():
     target_trainable, target_stored = rows[cli.reference][1]
 
     print(f"{cli.env_id} (obs {obs_dim}, act {act_dim}), hidden {cli.hidden_dim}; reference {cli.reference}\n")
-    print(f"| script | trainable parameters | stored floats | --hidden-dim for >= {cli.reference}'s trainable "
-          f"| --hidden-dim for >= {cli.reference}'s stored |")
+    print(f"| script | trainable parameters | stored floats | width for {cli.reference}'s trainable "
+          f"| width for {cli.reference}'s stored |")
     print("| --- | ---: | ---: | ---: | ---: |")
     for name, (module, (trainable, stored)) in rows.items():
         if name == cli.reference:
