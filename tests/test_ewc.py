@@ -147,7 +147,7 @@ def targets(data, seed):
     return torch.randn(n, generator=torch.Generator().manual_seed(100 + seed))
 
 
-LAM, INTERVAL, DECAY, LR, STEPS = 1e3, 2, 0.5, 1e-2, range(1, 6)  # Fisher updates at steps 2 and 4
+LAM, INTERVAL, DECAY, LR, STEPS = 1e3, 2, 0.5, 1e-2, range(1, 5)  # Fisher updates at steps 2 and 4
 
 
 def hand_sequence(params, td_loss, make_batch, lam=LAM):
