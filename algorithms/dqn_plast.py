@@ -15,9 +15,10 @@ info["task"]. Details, metrics and deviations: docs/fourrooms.md.
     k = min(n, steps to the episode end); no bootstrap when the episode terminated within the k steps;
     loss 0.5 (y - Q(s_t, a_t))^2 (the 0.5 (.)^2 of paper Eq. 6).
 
-    python algorithms/dqn_plast.py --drift periodic --severity severe --seed 1  # paper scale, 20M steps: a GPU, days
-    python algorithms/dqn_plast.py --total-timesteps 400 --steps-per-task 200 --learning-starts 50 --train-frequency 2 \
-        --batch-size 8 --buffer-size 1000 --eval-frequency 200 --eval-steps 50 --obs-size 16  # CPU, ~15 s
+    python algorithms/dqn_plast.py --drift periodic --severity severe --seed 1  # paper scale: 20M steps, a GPU
+    python algorithms/dqn_plast.py --total-timesteps 400 --steps-per-task 200 --learning-starts 50 \
+        --train-frequency 2 --batch-size 8 --buffer-size 1000 --eval-frequency 200 --eval-steps 50 \
+        --obs-size 16  # a CPU check
     python algorithms/dqn_plast.py --resume runs/<run folder>  # continue an interrupted run from its checkpoint
 """
 import copy

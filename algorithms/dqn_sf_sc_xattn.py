@@ -17,9 +17,10 @@ Details, metrics and deviations: docs/fourrooms.md.
     y = sum_{j<k} gamma^j r_{t+j+1} + gamma^k psi_target(s_{t+k}, a', w)^T w,  a' = argmax_b Q(s_{t+k}, b, w),
     k = min(n, steps to the episode end); no bootstrap when the episode terminated within the k steps.
 
-    python algorithms/dqn_sf_sc_xattn.py --drift periodic --severity severe --seed 1  # paper scale, 20M steps: a GPU, days
-    python algorithms/dqn_sf_sc_xattn.py --total-timesteps 400 --steps-per-task 200 --learning-starts 50 --train-frequency 2 \
-        --batch-size 8 --buffer-size 1000 --eval-frequency 200 --eval-steps 50 --obs-size 16  # CPU, ~15 s
+    python algorithms/dqn_sf_sc_xattn.py --drift periodic --severity severe --seed 1  # paper scale: 20M steps, a GPU
+    python algorithms/dqn_sf_sc_xattn.py --total-timesteps 400 --steps-per-task 200 --learning-starts 50 \
+        --train-frequency 2 --batch-size 8 --buffer-size 1000 --eval-frequency 200 --eval-steps 50 \
+        --obs-size 16  # a CPU check
     python algorithms/dqn_sf_sc_xattn.py --resume runs/<run folder>  # continue an interrupted run from its checkpoint
 """
 import copy
