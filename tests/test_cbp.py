@@ -24,13 +24,7 @@ from util import load_script, run_dirs, run_script, scalars, start_script, summa
 CBP_TAGS = {"cbp/units_replaced", "cbp/utility_mean"}
 
 
-@pytest.fixture(scope="module", autouse=True)
-def one_thread():
-    """Tiny networks: one intra-op thread (two spin against each other on a loaded 2-core machine), restored after."""
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
+pytestmark = pytest.mark.usefixtures("one_thread")  # tests/conftest.py
 
 
 @pytest.fixture(scope="module")

@@ -24,13 +24,7 @@ SCRIPTS = ("td3_ewc", "sf_ewc", "dqn_ewc", "dqn_sf_ewc")
 EWC_TAGS = {"ewc/penalty", "ewc/fisher_mean"}
 
 
-@pytest.fixture(scope="module", autouse=True)
-def one_thread():
-    """Tiny networks: one intra-op thread (on a busy 2-core machine a second one mostly waits), restored after."""
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
+pytestmark = pytest.mark.usefixtures("one_thread")  # tests/conftest.py
 
 
 @pytest.fixture(scope="module")

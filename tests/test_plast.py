@@ -25,13 +25,7 @@ from test_fourrooms_agents import SUMMARY_KEYS as DQN_SUMMARY_KEYS
 from util import load_script, run_dirs, run_script, scalars, start_script, summary
 
 
-@pytest.fixture(scope="module", autouse=True)
-def one_thread():
-    """Tiny networks: one intra-op thread (two spin against each other on a loaded 2-core machine: 50x slower)."""
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
+pytestmark = pytest.mark.usefixtures("one_thread")  # tests/conftest.py
 
 
 @pytest.fixture(scope="module")
