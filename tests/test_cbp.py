@@ -15,11 +15,11 @@ import math
 import pytest
 import torch
 import torch.nn as nn
-from test_continuous import BASE_TAGS, TINY, assert_same_run, wait_for
+from test_continuous import BASE_TAGS, TINY
 from test_continuous import SUMMARY_KEYS as BODIES_SUMMARY_KEYS
 from test_fourrooms_agents import SUMMARY_KEYS as FOURROOMS_SUMMARY_KEYS
 from test_fourrooms_agents import expected_tags, flags, side_by_side
-from util import load_script, run_dirs, run_script, scalars, start_script, summary
+from util import assert_same_run, load_script, run_dirs, run_script, scalars, start_script, summary, wait_for
 
 CBP_TAGS = {"cbp/units_replaced", "cbp/utility_mean"}
 

@@ -6,7 +6,6 @@ shared by the checks through a module-level cache.
 """
 import copy
 import inspect
-import json
 import math
 import shutil
 import signal
@@ -17,7 +16,8 @@ import pytest
 import torch
 import torch.nn.functional as F
 from consolidation import Consolidation
-from util import ROOT, load_script, run_dirs, run_script, scalars, start_script, summary
+from util import (ROOT, SAME_RUN_KEYS, assert_same_run, load_script, run_dirs, run_script, scalars,
+                  start_script, summary, wait_for)
 
 SCRIPTS = ("td3", "td3_sc", "sf", "sf_sc")
 DRIFTS = ("periodic", "nonperiodic", "ou", "none")
@@ -32,7 +32,6 @@ BASE_TAGS = {"charts/episodic_return", "charts/episodic_length", "charts/SPS", "
              "losses/qf1_values"}
 SF_TAGS = {"losses/reward_loss", "sf/w_norm"}
 SC_TAGS = {f"consolidation/u{k}_distance" for k in range(2, K + 1)}
-DETERMINISTIC_KEYS = ("final_eval_return", "auc", "eval_returns", "eval_steps", "losses", "global_step", "n_updates")
 
 
 @pytest.fixture(scope="module")
@@ -449,20 +448,12 @@ def test_same_seed_same_numbers(script, tmp_path_factory):
     proc, dirs = run_script(script, [*TINY, "--drift", "periodic"], tmp_path_factory.mktemp(f"{script}_again"))
     assert proc.returncode == 0, proc.stderr[-3000:]
     second = summary(dirs[0])
-    for key in DETERMINISTIC_KEYS:
+    for key in SAME_RUN_KEYS:
         assert first[key] == second[key], key
 
 
 # --- resume, interruption --------------------------------------------------------------------------------------
 LONG = [*TINY, "--total-timesteps", "4000", "--checkpoint-frequency", "1000", "--drift", "periodic"]
-
-
-def wait_for(path, process, timeout=120):
-    deadline = time.time() + timeout
-    while not path.exists():
-        assert process.poll() is None, f"the run ended before {path} appeared"
-        assert time.time() < deadline
-        time.sleep(0.02)
 
 
 def start_and_wait_for_checkpoint(script, runs_dir):
@@ -486,18 +477,6 @@ def uninterrupted(tmp_path_factory):
         assert proc.returncode == 0, proc.stderr[-3000:]
         out[script] = dirs[0]
     return out
-
-
-def assert_same_run(resumed, reference):
-    a, b = summary(resumed), summary(reference)
-    assert a["status"] == "ok"
-    for key in DETERMINISTIC_KEYS:
-        assert a[key] == b[key], key
-    tags_a, tags_b = scalars(resumed), scalars(reference)
-    assert set(tags_a) == set(tags_b)
-    for tag in tags_b:
-        if tag != "charts/SPS":  # TensorBoard holds each step once: what the killed run logged later is purged
-            assert tags_a[tag] == tags_b[tag], tag
 
 
 @pytest.mark.slow

@@ -14,11 +14,11 @@ import time
 import pytest
 import torch
 import torch.nn.functional as F
-from test_continuous import BASE_TAGS, SF_TAGS, TINY, assert_same_run, batch, sf_nets, td3_nets
+from test_continuous import BASE_TAGS, SF_TAGS, TINY, batch, sf_nets, td3_nets
 from test_continuous import SUMMARY_KEYS as BODIES_KEYS
 from test_fourrooms_agents import B, expected_tags, flags, side_by_side, tiny_batch, tiny_q, tiny_sf
 from test_fourrooms_agents import SUMMARY_KEYS as FOURROOMS_KEYS
-from util import load_script, run_dirs, run_script, scalars, start_script, summary
+from util import assert_same_run, load_script, run_dirs, run_script, scalars, start_script, summary
 
 SCRIPTS = ("td3_ewc", "sf_ewc", "dqn_ewc", "dqn_sf_ewc")
 EWC_TAGS = {"ewc/penalty", "ewc/fisher_mean"}

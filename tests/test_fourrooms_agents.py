@@ -23,7 +23,7 @@ import pytest
 import torch
 import torch.nn as nn
 import torch.nn.functional as F
-from util import load_script, run_dirs, run_script, scalars, start_script, summary
+from util import assert_same_run, load_script, run_dirs, run_script, scalars, start_script, summary, wait_for
 
 import envs
 from consolidation import Consolidation
@@ -552,12 +552,7 @@ def reference(tmp_path_factory):
 
 
 def assert_same_numbers(run, other):
-    first, second = summary(run), summary(other)
-    for key in NUMBERS:
-        assert first[key] == second[key], key
-    first, second = scalars(run), scalars(other)
-    for tag in CURVES:
-        assert first[tag] == second[tag], tag
+    assert_same_run(run, other, NUMBERS, CURVES)
 
 
 @pytest.mark.slow
@@ -598,14 +593,6 @@ def test_smoke_run(name, smoke):
 def test_same_seed_same_numbers(reference):
     """dqn_sf_sc.py twice with one seed: identical summary numbers and identical curves."""
     assert_same_numbers(*reference)
-
-
-def wait_for(path, process, timeout=120):
-    start = time.time()
-    while not path.exists():
-        assert process.poll() is None, process.communicate()[0][-3000:]
-        assert time.time() - start < timeout, f"no {path} after {timeout} s"
-        time.sleep(0.02)
 
 
 @pytest.mark.slow

@@ -17,12 +17,12 @@ import time
 import pytest
 import torch
 import torch.nn as nn
-from test_continuous import BASE_TAGS, TINY, assert_changed, assert_same, assert_same_run, batch
-from test_continuous import params, td3_nets, wait_for
+from test_continuous import BASE_TAGS, TINY, assert_changed, assert_same, batch
+from test_continuous import params, td3_nets
 from test_continuous import SUMMARY_KEYS as TD3_SUMMARY_KEYS
 from test_fourrooms_agents import ACTIONS, B, expected_tags, flags, perturbed, side_by_side, tiny_batch, tiny_q
 from test_fourrooms_agents import SUMMARY_KEYS as DQN_SUMMARY_KEYS
-from util import load_script, run_dirs, run_script, scalars, start_script, summary
+from util import assert_same_run, load_script, run_dirs, run_script, scalars, start_script, summary, wait_for
 
 
 pytestmark = pytest.mark.usefixtures("one_thread")  # tests/conftest.py

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 import torch
 from test_continuous import start_and_wait_for_checkpoint, values
-from util import load_script, run_script, scalars, summary
+from util import assert_same_run, load_script, run_script, scalars, summary
 
 import envs
 
@@ -24,7 +24,6 @@ SUMMARY_KEYS = {"status", "error", "final_eval_return", "auc", "sps", "wall_time
 TAGS = {"charts/episodic_return", "charts/episodic_length", "charts/SPS", "charts/learning_rate", "drift/value",
         "eval/episodic_return", "eval/auc", "losses/value_loss", "losses/policy_loss", "losses/entropy",
         "losses/old_approx_kl", "losses/approx_kl", "losses/clipfrac", "losses/explained_variance"}
-DETERMINISTIC_KEYS = ("final_eval_return", "auc", "eval_returns", "eval_steps", "losses", "global_step", "n_updates")
 
 
 @pytest.fixture(scope="module")
@@ -255,15 +254,7 @@ def test_ctrl_c_mid_episode_checkpoints_and_resumes_to_the_same_numbers(tmp_path
     assert 0 < len(checkpoint["episode_actions"][0]) < 1000  # mid-episode: the resume replays it
     proc, _ = run_script("ppo", ["--resume", run_dir], tmp_path / "runs")
     assert proc.returncode == 0, proc.stderr[-3000:]
-    a, b = summary(run_dir), summary(reference)
-    assert a["status"] == "ok"
-    for key in DETERMINISTIC_KEYS:
-        assert a[key] == b[key], key
-    tags_a, tags_b = scalars(run_dir), scalars(reference)
-    assert set(tags_a) == set(tags_b)
-    for tag in tags_b:
-        if tag != "charts/SPS":
-            assert tags_a[tag] == tags_b[tag], tag
+    assert_same_run(run_dir, reference)
 
 
 @pytest.mark.slow

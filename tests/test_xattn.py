@@ -14,7 +14,7 @@ import torch
 import torch.nn.functional as F
 from test_continuous import assert_same, batch, params
 from test_fourrooms_agents import ACTIONS, B, OBS, tiny_batch
-from util import load_script, run_dirs, run_script, scalars, start_script, summary
+from util import assert_same_run, load_script, run_dirs, run_script, scalars, start_script, summary
 
 from consolidation import Consolidation
 
@@ -287,10 +287,4 @@ def test_killed_run_resumes_to_the_same_numbers(tmp_path_factory, tmp_path):
     assert len(checkpoint["optimizer"]["param_groups"]) == 2
     proc, _ = run_script(FOURROOMS, ["--resume", run], tmp_path / "elsewhere", timeout=600)
     assert proc.returncode == 0, proc.stderr[-3000:]
-    first, second = summary(run), summary(reference)
-    for key in ("final_eval_return", "auc", "global_step", "n_updates", "eval_steps", "eval_returns", "losses"):
-        assert first[key] == second[key], key
-    tags, reference_tags = scalars(run), scalars(reference)
-    for tag in reference_tags:
-        if tag != "charts/SPS":
-            assert tags[tag] == reference_tags[tag], tag
+    assert_same_run(run, reference)

@@ -60,3 +60,34 @@ def scalars(run_dir):
     events = EventAccumulator(str(run_dir), size_guidance={"scalars": 0})
     events.Reload()
     return {tag: [(e.step, e.value) for e in events.Scalars(tag)] for tag in events.Tags()["scalars"]}
+
+
+# the summary numbers a same-seed (or resumed) run repeats exactly; the timings (sps, wall_time_s) differ
+SAME_RUN_KEYS = ("final_eval_return", "auc", "eval_returns", "eval_steps", "losses", "global_step", "n_updates")
+
+
+def wait_for(path, process, timeout=120):
+    """Wait until `path` exists while `process` runs (its output in the message if it ended first)."""
+    import time
+
+    deadline = time.time() + timeout
+    while not Path(path).exists():
+        assert process.poll() is None, f"the run ended before {path} appeared: {process.communicate()[0][-3000:]}"
+        assert time.time() < deadline, f"no {path} after {timeout} s"
+        time.sleep(0.02)
+
+
+def assert_same_run(run_dir, reference, keys=SAME_RUN_KEYS, curves=None):
+    """`run_dir` (resumed, or repeated with the same seed) ends with `reference`'s summary numbers `keys` and its
+    TensorBoard curves (`curves`, default every tag but charts/SPS: TensorBoard holds each step once, what a
+    killed run logged after its checkpoint being purged)."""
+    a, b = summary(run_dir), summary(reference)
+    assert a["status"] == "ok"
+    for key in keys:
+        assert a[key] == b[key], key
+    tags_a, tags_b = scalars(run_dir), scalars(reference)
+    if curves is None:
+        assert set(tags_a) == set(tags_b)
+        curves = [tag for tag in tags_b if tag != "charts/SPS"]
+    for tag in curves:
+        assert tags_a[tag] == tags_b[tag], tag
