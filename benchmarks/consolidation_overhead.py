@@ -76,42 +76,32 @@ def step_vs_copy(K, reps, device, stat=statistics.median):
     return cons.live.numel(), *(stat(t) for t in times)
 
 
-def sps_ratio(device=torch.device("cpu"), ks=(3, 6, 9), reps=2, steps=6000, learning_starts=1000):
+def sps_ratio(device=torch.device("cpu"), ks=(3, 6, 9), reps=2, steps=6000):
     """(b) SPS of sf_sc.py against sf.py at K = 3, 6, 9 (paper: four rooms FPS SF 470, SF+SC 344 at K=9).
 
-    Short cheetah runs of the real scripts at --hidden-dim 256 --batch-size 256, no evaluation but the final one
-    (the summary's sps excludes evaluation time), interleaved sf, sf_sc K=3, 6, 9, sf, ... so that every config
-    sees the same machine load; median SPS per config over `reps`. Target: ratio >= 0.9 at K = 9."""
-    import json
-    import subprocess
+    Short cheetah runs of the real scripts in script_sps.py's `bodies` config (hidden 256, batch 256, learning from
+    step 1000, the summary's sps excludes evaluation time), interleaved sf, sf_sc K=3, 6, 9, sf, ... so that every
+    config sees the same machine load; median SPS per config over `reps`. Target: ratio >= 0.9 at K = 9."""
     import tempfile
 
-    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-    common = ["--env-id", "cheetah", "--drift", "periodic", "--hidden-dim", "256", "--batch-size", "256",
-              "--total-timesteps", str(steps), "--learning-starts", str(learning_starts), "--buffer-size", str(steps),
-              "--eval-frequency", str(10 * steps), "--eval-episodes", "1", "--no-progress",
-              "--cuda" if device.type == "cuda" else "--no-cuda"]
+    from script_sps import family_flags, sps
+
+    flags = family_flags("bodies", steps, device.type == "cuda")
     configs = [("sf", [])] + [(f"sf_sc K={K}", ["--num-consolidation-variables", str(K)]) for K in ks]
-    sps = {name: [] for name, _ in configs}
-    print(f"(b) SPS of sf_sc.py vs sf.py: cheetah, hidden 256, batch 256, {steps} steps "
-          f"({steps - learning_starts} learning), {reps} interleaved rounds, device={device}", flush=True)
+    results = {name: [] for name, _ in configs}
+    print(f"(b) SPS of sf_sc.py vs sf.py: cheetah, hidden 256, batch 256, {steps} steps, {reps} interleaved rounds, "
+          f"device={device}", flush=True)
     with tempfile.TemporaryDirectory() as tmp:
         for rep in range(reps):
             for name, extra in configs:
-                runs_dir = os.path.join(tmp, f"{name.replace(' ', '_')}_{rep}")
-                script = os.path.join("algorithms", name.split()[0] + ".py")
-                subprocess.run([sys.executable, script, *common, *extra, "--runs-dir", runs_dir], cwd=root,
-                               check=True, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-                (run_dir,) = os.listdir(runs_dir)
-                with open(os.path.join(runs_dir, run_dir, "summary.json")) as f:
-                    sps[name].append(json.load(f)["sps"])
-                print(f"  round {rep + 1}: {name:10s} {sps[name][-1]:7.1f} SPS", flush=True)
-    base = statistics.median(sps["sf"])
-    ratios = {K: statistics.median(sps[f"sf_sc K={K}"]) / base for K in ks}
+                results[name].append(sps(name.split()[0], flags + extra, tmp))
+                print(f"  round {rep + 1}: {name:10s} {results[name][-1]:7.1f} SPS", flush=True)
+    base = statistics.median(results["sf"])
+    ratios = {K: statistics.median(results[f"sf_sc K={K}"]) / base for K in ks}
     print(f"{'config':10s} {'median SPS':>10s} {'ratio':>6s}")
     print(f"{'sf':10s} {base:10.1f} {1:6.3f}")
     for K in ks:
-        print(f"{f'sf_sc K={K}':10s} {statistics.median(sps[f'sf_sc K={K}']):10.1f} {ratios[K]:6.3f}")
+        print(f"{f'sf_sc K={K}':10s} {statistics.median(results[f'sf_sc K={K}']):10.1f} {ratios[K]:6.3f}")
     if 9 in ratios:
         print(f"SPS ratio sf_sc/sf at K=9: {ratios[9]:.3f} (target >= 0.9: {'met' if ratios[9] >= 0.9 else 'MISSED'})")
     return ratios
