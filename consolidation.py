@@ -25,13 +25,44 @@ but up to 10x slower on an oversubscribed one). The step reads only the three di
 __init__: `backflow=False` zeroes row 0 of L before they are taken, a chain with forward flow and leak but no
 pull of u_2 on u_1 (for cross-attention recall, docs/xattn.md).
 
+`fused=True` (the scripts' --compile) runs the same step as one compiled pass (`fused_step` under torch.compile):
+each column's K values are read once and written back in place, where the four ops above read and write the
+block about five times. Same numbers as the plain step (bitwise on this CPU; tests/test_consolidation.py); at the
+paper's humanoid size it takes about a third of a copy of the chain, the plain step 3-4 copies
+(benchmarks/consolidation_overhead.py). The first step compiles (seconds). The plain step is the reference.
+
 Usage (the params must be on their final device and dtype first; the optimizer may be built before or after):
     net.to(device); cons = Consolidation(list(net.parameters()), num_variables=9)
     opt = torch.optim.Adam(net.parameters()); ...; loss.backward(); opt.step(); cons.step()
 Anything that later re-points `p.data` (net.to(device), net.double(), load_state_dict(assign=True)) cuts the
 link; step() then raises. net.load_state_dict, in-place ops and copy.deepcopy(net) are fine.
 """
+import functools
+
 import torch
+
+
+def fused_step(live, diag, lower, upper, *rows):
+    """Consolidation.step(fused=True): the same step in one compiled pass over the chain, in place. With u_2..u_K
+    as separate row inputs, the compiler emits one loop over the columns that reads each column's K values once
+    and writes them back (u_1 into `live`); every term is from the old values (Jacobi) and summed as step() sums."""
+    u, new = [live.to(rows[0].dtype), *rows], []
+    for k in range(len(u)):  # Eqs. 12-14
+        flow = diag[k] * u[k]
+        if k > 0:
+            flow = flow + lower[k - 1] * u[k - 1]
+        if k < len(u) - 1:
+            flow = flow + upper[k] * u[k + 1]
+        new.append(u[k] + flow)
+    for row, value in zip(rows, new[1:]):
+        row.copy_(value)
+    live.copy_(new[0])
+
+
+@functools.cache
+def compiled_fused_step():
+    """fused_step under torch.compile, built at the first Consolidation(fused=True) (importing the compiler is slow)."""
+    return torch.compile(fused_step)
 
 
 class Consolidation:
@@ -41,11 +72,12 @@ class Consolidation:
     hidden     (K-1, N) float64 (the params' dtype if exact=False): u_2..u_K, one fixed tensor, writable in
                place (`cons.hidden[0] = ...` sets u_2)
     rows()     (K, N) float64 copy of the whole chain, row 0 = live
+    fused      whether step() runs the compiled single pass (fused_step)
     L, matrix  (K, K) float64 on the params' device: L of the step, and I + L
     C, g       (K,) float64: capacities C_1..C_K and flows g_{1,2}..g_{K,K+1}
     """
 
-    def __init__(self, params, num_variables=9, g12=0.125, c1=2.0, lr=1.0, exact=True, backflow=True):
+    def __init__(self, params, num_variables=9, g12=0.125, c1=2.0, lr=1.0, exact=True, backflow=True, fused=False):
         self.params = list(params)
         K = num_variables
         if not isinstance(K, int) or K < 2:
@@ -89,13 +121,21 @@ class Consolidation:
             self._out = torch.empty_like(self._u)  # preallocated L U
         self.hidden = self._u[1:]
         self._ptrs = [p.data_ptr() for p in self.params]
+        self.fused = fused
+        if fused:  # the same step as one compiled pass over the chain, in place (see _fused_step)
+            self._rows = self.hidden.unbind(0)  # u_2..u_K as separate inputs: the compiler then fuses per column
+            self._fused_step = compiled_fused_step()
 
+    @torch.compiler.disable  # called from a compiled update function, it runs as is (the fused path compiles itself)
     @torch.no_grad()
     def step(self):
         """One Euler step of Eqs. 12-14 on [u_1^{t+1/2}; u_2^t; ...; u_K^t]; u_1^{t+1} lands in the live params."""
         if any(p.data_ptr() != ptr for p, ptr in zip(self.params, self._ptrs)):
             raise RuntimeError("a parameter no longer views Consolidation.live (was .data re-pointed, e.g. by "
                                "net.to(device)?); build Consolidation after the net is on its final device")
+        if self.fused:
+            self._fused_step(self.live, self._diag, self._lower, self._upper, *self._rows)
+            return
         u, out = self._u, self._out
         u[0].copy_(self.live)  # u_1^{t+1/2} as the optimizer left it (exact in float64 or the same dtype)
         # L U, every entry from the old U (Jacobi); the small flows are kept on their own scale, not u's:

@@ -388,3 +388,50 @@ def test_cuda_matches_cpu():
     torch.testing.assert_close(c_gpu.rows().cpu(), c_cpu.rows(), rtol=0, atol=1e-12)
     torch.testing.assert_close(flat(net_gpu).cpu(), c_cpu.live, rtol=0, atol=1e-6)
     assert c_gpu.distances().is_cuda
+
+
+@pytest.mark.slow  # compiles (seconds), in process
+def test_fused_step_equals_the_plain_step_and_runs_inside_a_compiled_update():
+    """fused=True (one compiled pass, in place) gives step()'s numbers over many steps, for short and long chains,
+    both storages, with and without backflow, after load_state_dict, and when called from a compiled function."""
+    torch.manual_seed(0)
+    for K, exact, backflow in [(9, True, True), (9, True, False), (3, False, True)]:
+        nets = [nn.Sequential(nn.Linear(7, 5), nn.Linear(5, 3)) for _ in range(2)]
+        nets[1].load_state_dict(nets[0].state_dict())
+        plain, fused = (Consolidation(list(net.parameters()), K, exact=exact, backflow=backflow, fused=f)
+                        for net, f in zip(nets, (False, True)))
+        version = fused.hidden._version
+        for t in range(300):
+            if t == 100:  # a restored chain keeps fusing (the rows it steps are views of `hidden`)
+                fused.load_state_dict(plain.state_dict())
+            pull = [torch.randn_like(p) for p in nets[0].parameters()]
+            for net in nets:
+                with torch.no_grad():
+                    for p, g in zip(net.parameters(), pull):
+                        p.add_(0.1 * g)
+            plain.step()
+            fused.step()
+        assert fused.hidden._version > version  # in place, seen by readers that watch the version (cross-attention)
+        torch.testing.assert_close(fused.rows(), plain.rows(), rtol=1e-12, atol=1e-14)
+        assert not torch.equal(plain.rows()[0], plain.rows()[-1])  # the chain moved
+
+    nets = [nn.Linear(4, 3) for _ in range(2)]
+    nets[1].load_state_dict(nets[0].state_dict())
+    chains = [Consolidation(list(net.parameters()), 3, fused=f) for net, f in zip(nets, (False, True))]
+    opts = [torch.optim.SGD(net.parameters(), lr=0.1) for net in nets]
+
+    def update(net, opt, cons, x):  # the SC scripts' shape: a gradient step, then the chain step
+        loss = net(x).square().sum()
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        cons.step()
+        return loss.detach()
+
+    compiled = torch.compile(update)
+    for _ in range(5):
+        x = torch.randn(8, 4)
+        update(nets[0], opts[0], chains[0], x)
+        compiled(nets[1], opts[1], chains[1], x)
+    torch.testing.assert_close(chains[1].rows(), chains[0].rows(), rtol=1e-6, atol=1e-7)
+    assert not torch.equal(chains[0].rows()[0], chains[0].rows()[1])
