@@ -434,8 +434,30 @@ def _fourrooms_class():
         from miniworld.entity import Box
         from miniworld.miniworld import MiniWorldEnv
         from miniworld.params import DEFAULT_PARAMS
+        from pyglet.gl import GL_COMPILE, glCallList, glEndList, glGenLists, glNewList
     except ImportError as error:  # pyglet: 'Library "EGL" not found.'
         raise _gl_error("miniworld (pyglet)", error) from error
+
+    class FixedBox(Box):
+        """A box drawn from its own display list: Miniworld issues every GL call of a non-static entity from
+        Python each frame (most of our per-step cost over raw FourRooms); this box records them once and
+        replays them, the same image. Recorded again when its position, heading or colour changed. Not
+        Miniworld's static list 1: every Miniworld env in a process shares that one and rewrites it at reset."""
+
+        def __init__(self, color, lists):
+            super().__init__(color=color)
+            self.lists, self.recorded = lists, None  # lists: the env's display list id per colour, kept over resets
+
+        def render(self):
+            key = (self.pos.tobytes(), self.dir, self.color_vec.tobytes())
+            if key != self.recorded:
+                if self.color not in self.lists:
+                    self.lists[self.color] = glGenLists(1)
+                glNewList(self.lists[self.color], GL_COMPILE)
+                super().render()
+                glEndList()
+                self.recorded = key
+            glCallList(self.lists[self.color])
 
     class SlipperyFourRooms(MiniWorldEnv):
         """Four 6x6 rooms, a green and a yellow box; task 1 rewards green +1 / yellow -1, task 2 the reverse.
@@ -459,7 +481,7 @@ def _fourrooms_class():
                 raise ValueError("steps_per_task and max_episode_steps must be >= 1 and obs_size >= 8")
             self.drift_kind, self.low, self.high, self.drift_params = drift_kind, low, high, dict(drift_params or {})
             self.tasks, self.steps_per_task = tuple(tasks), int(steps_per_task)
-            self.held, self.held_task = None, None
+            self.held, self.held_task, self.box_lists = None, None, {}
             self._restart_clock(seed)
             self.task, self.slip_p = self.tasks[0], 0.0
             params = DEFAULT_PARAMS.no_random()
@@ -490,8 +512,9 @@ def _fourrooms_class():
             for a, b, door in ((0, 1, dict(min_z=3, max_z=5)), (1, 2, dict(min_x=3, max_x=5)),
                                (2, 3, dict(min_z=-5, max_z=-3)), (3, 0, dict(min_x=-5, max_x=-3))):
                 self.connect_rooms(rooms[a], rooms[b], max_y=2.2, **door)  # 2-unit doorways
-            self.green = self.place_entity(Box(color="green"), pos=np.array([1.5, 0.0, 1.5]), dir=0.0)
-            self.yellow = self.place_entity(Box(color="yellow"), pos=np.array([-1.5, 0.0, -1.5]), dir=0.0)
+            green, yellow = FixedBox("green", self.box_lists), FixedBox("yellow", self.box_lists)
+            self.green = self.place_entity(green, pos=np.array([1.5, 0.0, 1.5]), dir=0.0)
+            self.yellow = self.place_entity(yellow, pos=np.array([-1.5, 0.0, -1.5]), dir=0.0)
             self.place_agent(dir=self.np_random.integers(4) * math.pi / 2)  # heading in {0, 90, 180, 270}
 
         def reset(self, *, seed=None, options=None):
