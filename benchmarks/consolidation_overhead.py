@@ -2,13 +2,15 @@
 
 (a) Consolidation.step at K = 3, 6, 9 on the paper-size SF side of SF+SC for humanoid, timed side by side
     (interleaved reps) with one plain copy of the chain's storage (the float64 rows u_2..u_K and the live fp32
-    u_1) and with the step of Consolidation(..., exact=False), the all-fp32 chain used before (same four
-    vectorised ops on fp32 rows; it rounds the slow rows' updates away). Target: <= 3x a copy. For scale,
-    one Adam update of the same parameters on a batch of 256 ("update").
-(b) SPS of sf_sc.py against sf.py (--skip-sps leaves it out; it runs the scripts with their current flags).
+    u_1, into a second buffer), with the fused step (Consolidation(..., fused=True): one compiled in-place pass,
+    the scripts' --compile) and with the step of Consolidation(..., exact=False), the all-fp32 chain used before
+    (same four vectorised ops on fp32 rows; it rounds the slow rows' updates away). Target: fused <= 1.5x a copy.
+    For scale, one Adam update of the same parameters on a batch of 256 ("update"). Printed: the statistic over
+    the reps and, for the ratios, their spread over 5 equal blocks of the reps.
+(b) SPS of sf_sc.py against sf.py at K = 3, 6, 9, both plain or both with --compile (--skip-sps leaves it out).
 
     python benchmarks/consolidation_overhead.py [--reps 50] [--device cpu|cuda] [--stat median|min] [--threads T]
-                                                [--skip-sps]
+                                                [--skip-sps] [--sps-reps 5] [--compile]
 """
 import argparse
 import os
@@ -44,10 +46,11 @@ def timed(fn, device):
     return time.perf_counter() - t0
 
 
-def step_vs_copy(K, reps, device, stat=statistics.median):
-    """N, and `stat` (median or min) of the seconds of the step (exact), the fp32 step, one copy, one update."""
+def step_vs_copy(K, reps, device):
+    """N, and per function (step, fused step, fp32 step, copy, update) the list of its timed seconds."""
     net = sf_side(device)  # on its final device before Consolidation (the params become views of its buffer)
     cons = Consolidation(list(net.parameters()), num_variables=K)
+    fused = Consolidation(list(sf_side(device).parameters()), num_variables=K, fused=True)
     fp32 = Consolidation(list(sf_side(device).parameters()), num_variables=K, exact=False)
     src = (cons.hidden.clone(), cons.live.clone())
     dst = tuple(torch.empty_like(t) for t in src)
@@ -65,46 +68,60 @@ def step_vs_copy(K, reps, device, stat=statistics.median):
         sum(head(h).square().mean() for head in net[1:]).backward()
         opt.step()
 
-    fns = (cons.step, fp32.step, copy, update)
-    for _ in range(3):  # warm up allocator / kernels
+    fns = (cons.step, fused.step, fp32.step, copy, update)
+    for _ in range(3):  # warm up allocator / kernels (the fused step compiles at its first call)
         for fn in fns:
             fn()
-    times = [[], [], [], []]
+    times = [[] for _ in fns]
     for _ in range(reps):  # interleaved so all see the same machine load
         for t, fn in zip(times, fns):
             t.append(timed(fn, device))
-    return cons.live.numel(), *(stat(t) for t in times)
+    return cons.live.numel(), times
 
 
-def sps_ratio(device=torch.device("cpu"), ks=(3, 6, 9), reps=2, steps=6000):
+def spread(num, den, stat, blocks=5):
+    """min and max over `blocks` equal slices of the reps of stat(num) / stat(den): what a shorter rerun moves."""
+    n = len(num) // blocks
+    if n == 0:
+        return float("nan"), float("nan")
+    ratios = [stat(num[i * n:(i + 1) * n]) / stat(den[i * n:(i + 1) * n]) for i in range(blocks)]
+    return min(ratios), max(ratios)
+
+
+def sps_ratio(device=torch.device("cpu"), ks=(3, 6, 9), reps=5, steps=6000, compile=False):
     """(b) SPS of sf_sc.py against sf.py at K = 3, 6, 9 (paper: four rooms FPS SF 470, SF+SC 344 at K=9).
 
     Short cheetah runs of the real scripts in script_sps.py's `bodies` config (hidden 256, batch 256, learning from
     step 1000, the summary's sps excludes evaluation time), interleaved sf, sf_sc K=3, 6, 9, sf, ... so that every
-    config sees the same machine load; median SPS per config over `reps`. Target: ratio >= 0.9 at K = 9."""
+    config sees the same machine load; per round the ratio sf_sc / sf of the runs side by side, median over `reps`
+    rounds with min and max. compile: both with --compile (fused chain step). Target at K = 9: >= 0.9 plain,
+    >= 0.97 compiled."""
     import tempfile
 
     from script_sps import family_flags, sps
 
-    flags = family_flags("bodies", steps, device.type == "cuda")
+    flags = family_flags("bodies", steps, device.type == "cuda") + (["--compile"] if compile else [])
     configs = [("sf", [])] + [(f"sf_sc K={K}", ["--num-consolidation-variables", str(K)]) for K in ks]
     results = {name: [] for name, _ in configs}
     print(f"(b) SPS of sf_sc.py vs sf.py: cheetah, hidden 256, batch 256, {steps} steps, {reps} interleaved rounds, "
-          f"device={device}", flush=True)
+          f"device={device}{', both --compile' if compile else ''}", flush=True)
     with tempfile.TemporaryDirectory() as tmp:
         for rep in range(reps):
             for name, extra in configs:
                 results[name].append(sps(name.split()[0], flags + extra, tmp))
                 print(f"  round {rep + 1}: {name:10s} {results[name][-1]:7.1f} SPS", flush=True)
-    base = statistics.median(results["sf"])
-    ratios = {K: statistics.median(results[f"sf_sc K={K}"]) / base for K in ks}
-    print(f"{'config':10s} {'median SPS':>10s} {'ratio':>6s}")
-    print(f"{'sf':10s} {base:10.1f} {1:6.3f}")
+    ratios = {K: [m / b for m, b in zip(results[f"sf_sc K={K}"], results["sf"])] for K in ks}
+    print(f"{'config':10s} {'median SPS':>10s} {'ratio':>6s} {'min':>6s} {'max':>6s}  (ratio: median over rounds)")
+    print(f"{'sf':10s} {statistics.median(results['sf']):10.1f} {1:6.3f}")
     for K in ks:
-        print(f"{f'sf_sc K={K}':10s} {statistics.median(results[f'sf_sc K={K}']):10.1f} {ratios[K]:6.3f}")
+        r = ratios[K]
+        print(f"{f'sf_sc K={K}':10s} {statistics.median(results[f'sf_sc K={K}']):10.1f} {statistics.median(r):6.3f} "
+              f"{min(r):6.3f} {max(r):6.3f}")
+    target = 0.97 if compile else 0.9
     if 9 in ratios:
-        print(f"SPS ratio sf_sc/sf at K=9: {ratios[9]:.3f} (target >= 0.9: {'met' if ratios[9] >= 0.9 else 'MISSED'})")
-    return ratios
+        r9 = statistics.median(ratios[9])
+        print(f"SPS ratio sf_sc/sf at K=9: {r9:.3f} (target >= {target}: {'met' if r9 >= target else 'MISSED'})")
+    return {K: statistics.median(r) for K, r in ratios.items()}
 
 
 def main():
@@ -116,25 +133,32 @@ def main():
     parser.add_argument("--threads", type=int, default=None, help="torch CPU threads (default: torch's own)")
     parser.add_argument("--skip-sps", action=argparse.BooleanOptionalAction, default=False,
                         help="skip part (b), the SPS comparison of sf_sc.py against sf.py")
+    parser.add_argument("--sps-reps", type=int, default=5, help="interleaved rounds of part (b)")
+    parser.add_argument("--compile", action=argparse.BooleanOptionalAction, default=False,
+                        help="part (b) with --compile for both scripts")
     args = parser.parse_args()
     device = torch.device(args.device)
     if args.threads:
         torch.set_num_threads(args.threads)
     stat = {"median": statistics.median, "min": min}[args.stat]
-    print(f"(a) Consolidation.step (u_2..u_K in float64) vs one copy of its storage and vs exact=False (fp32); "
-          f"device={device}, threads={torch.get_num_threads()}, {args.stat} of {args.reps} reps")
-    print(f"{'K':>2} {'N':>9} {'step ms':>9} {'fp32 ms':>9} {'copy ms':>9} {'update ms':>9} {'step/copy':>9} "
-          f"{'step/fp32':>9} {'step/update':>11}")
-    ratios = {}
+    print(f"(a) Consolidation.step (u_2..u_K in float64), plain and fused, vs one copy of its storage and vs "
+          f"exact=False (fp32); device={device}, threads={torch.get_num_threads()}, {args.stat} of {args.reps} reps; "
+          f"[min..max] over 5 blocks of the reps")
+    print(f"{'K':>2} {'N':>9} {'step ms':>8} {'fused ms':>8} {'fp32 ms':>8} {'copy ms':>8} {'update ms':>9} "
+          f"{'step/copy':>18} {'fused/copy':>18} {'step/fp32':>9} {'step/update':>11}")
+    fused_ratios = {}
     for K in (3, 6, 9):
-        N, t_step, t_fp32, t_copy, t_update = step_vs_copy(K, args.reps, device, stat)
-        ratios[K] = t_step / t_copy
-        print(f"{K:>2} {N:>9} {t_step * 1e3:>9.3f} {t_fp32 * 1e3:>9.3f} {t_copy * 1e3:>9.3f} {t_update * 1e3:>9.3f} "
-              f"{ratios[K]:>8.2f}x {t_step / t_fp32:>8.2f}x {t_step / t_update:>10.2f}x")
-    print("step/copy:", ", ".join(f"K={K}: {r:.2f}x" for K, r in ratios.items()),
-          "(target <= 3x)" if max(ratios.values()) <= 3 else "(ABOVE the 3x target)")
+        N, (t_step, t_fused, t_fp32, t_copy, t_update) = step_vs_copy(K, args.reps, device)
+        s_step, s_fused, s_fp32, s_copy, s_update = (stat(t) for t in (t_step, t_fused, t_fp32, t_copy, t_update))
+        fused_ratios[K] = s_fused / s_copy
+        (lo_s, hi_s), (lo_f, hi_f) = spread(t_step, t_copy, stat), spread(t_fused, t_copy, stat)
+        print(f"{K:>2} {N:>9} {s_step * 1e3:>8.2f} {s_fused * 1e3:>8.2f} {s_fp32 * 1e3:>8.2f} {s_copy * 1e3:>8.2f} "
+              f"{s_update * 1e3:>9.2f} {s_step / s_copy:>5.2f}x [{lo_s:.2f}..{hi_s:.2f}] "
+              f"{fused_ratios[K]:>5.2f}x [{lo_f:.2f}..{hi_f:.2f}] {s_step / s_fp32:>8.2f}x {s_step / s_update:>10.2f}x")
+    print("fused/copy:", ", ".join(f"K={K}: {r:.2f}x" for K, r in fused_ratios.items()),
+          "(target <= 1.5x: met)" if max(fused_ratios.values()) <= 1.5 else "(ABOVE the 1.5x target)")
     if not args.skip_sps:
-        sps_ratio(device=device)
+        sps_ratio(device=device, reps=args.sps_reps, compile=args.compile)
 
 
 if __name__ == "__main__":

@@ -2,7 +2,8 @@
 
 Each script runs as a user runs it, one at a time, interleaved (base, method, base, method, ... per round) so that
 a change of machine load hits all of them; SPS is each run's summary.json `sps` (env steps per second of the
-training loop, evaluation excluded). Ratios are of medians over the rounds.
+training loop; evaluation and, with --compile, compiling excluded). Each round gives a ratio method / base of two
+runs side by side; printed: the median over rounds, its min and max, and every round's ratio.
 
 Families (the config every run of a family shares):
   bodies     cheetah, hidden 256, batch 256, learning from step 1000, one evaluation episode at the end
@@ -12,6 +13,8 @@ Families (the config every run of a family shares):
     python benchmarks/script_sps.py --family bodies --pairs td3:td3_sc sf:sf_sc [--reps 2] [--steps 6000]
     python benchmarks/script_sps.py --family fourrooms --pairs dqn_sf:dqn_sf_sc --steps 500
     python benchmarks/script_sps.py --family bodies --pairs sf:sf_sc --extra "--num-consolidation-variables 3"
+    python benchmarks/script_sps.py --family bodies --pairs td3:td3 sf:sf --extra "--compile"  # compiled / plain
+    python benchmarks/script_sps.py --family bodies --pairs sf:sf_sc --base-extra "--compile" --extra "--compile"
 """
 import argparse
 import json
@@ -51,9 +54,10 @@ def main():
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--family", choices=("bodies", "fourrooms"), required=True)
     parser.add_argument("--pairs", nargs="+", required=True, help="base:method pairs of script names")
-    parser.add_argument("--reps", type=int, default=2, help="interleaved rounds")
+    parser.add_argument("--reps", type=int, default=5, help="interleaved rounds")
     parser.add_argument("--steps", type=int, default=None, help="env steps a run (bodies 6000, fourrooms 500)")
-    parser.add_argument("--extra", default="", help="more flags for the method scripts, one quoted string")
+    parser.add_argument("--extra", default="", help="more flags for the method runs, one quoted string")
+    parser.add_argument("--base-extra", default="", help="more flags for the base runs, one quoted string")
     parser.add_argument("--cuda", action="store_true")
     cli = parser.parse_args()
     pairs = [tuple(pair.split(":")) for pair in cli.pairs]
@@ -61,21 +65,24 @@ def main():
         parser.error("--pairs takes base:method, e.g. td3:td3_sc")
     steps = cli.steps or (6000 if cli.family == "bodies" else 500)
     flags = family_flags(cli.family, steps, cli.cuda)
-    scripts = list(dict.fromkeys(script for pair in pairs for script in pair))
-    bases = {base for base, _ in pairs}
-    results = {script: [] for script in scripts}
+    # a config is a script and its extra flags: td3:td3 --extra "--compile" compares a script with itself compiled
+    pairs = [((base, cli.base_extra), (method, cli.extra)) for base, method in pairs]
+    configs = list(dict.fromkeys(config for pair in pairs for config in pair))
+    label = {config: " ".join(part for part in config if part) for config in configs}
+    results = {config: [] for config in configs}
     with tempfile.TemporaryDirectory() as workdir:
         for rep in range(cli.reps):
-            for script in scripts:
-                extra = [] if script in bases else shlex.split(cli.extra)
-                results[script].append(sps(script, flags + extra, workdir))
-                print(f"round {rep + 1}/{cli.reps} {script:16s} {results[script][-1]:8.1f} SPS", flush=True)
-    median = {script: statistics.median(values) for script, values in results.items()}
+            for config in configs:
+                script, extra = config
+                results[config].append(sps(script, flags + shlex.split(extra), workdir))
+                print(f"round {rep + 1}/{cli.reps} {label[config]:28s} {results[config][-1]:8.1f} SPS", flush=True)
     print(f"\n{cli.family}, {steps} env steps a run, {cli.reps} interleaved rounds, "
           f"{'cuda' if cli.cuda else 'cpu'}, OMP_NUM_THREADS={os.environ.get('OMP_NUM_THREADS', 'unset')}")
-    for base, method in pairs:
-        print(f"  {method:16s} / {base:12s} = {median[method] / median[base]:.3f}   "
-              f"({median[method]:.1f} / {median[base]:.1f} SPS)")
+    for base, method in pairs:  # each round's ratio is of two runs side by side; its spread says what a rerun moves
+        ratios = [m / b for m, b in zip(results[method], results[base])]
+        print(f"  {label[method]:28s} / {label[base]:16s} = {statistics.median(ratios):.3f} median of rounds "
+              f"(min {min(ratios):.3f}, max {max(ratios):.3f}; rounds {' '.join(f'{r:.3f}' for r in ratios)}); "
+              f"median SPS {statistics.median(results[method]):.1f} / {statistics.median(results[base]):.1f}")
 
 
 if __name__ == "__main__":
