@@ -57,6 +57,10 @@ class Args:
     """if toggled, deterministic torch algorithms (`torch.use_deterministic_algorithms`, cudnn, cuBLAS workspace)"""
     cuda: bool = True
     """if toggled, cuda will be enabled when available"""
+    compile: bool = False
+    """if toggled, torch.compile the update functions (opt-in fast path; its compile time is left out of SPS)"""
+    cudagraphs: bool = False
+    """if toggled, also replay the compiled updates as CUDA graphs (mode "reduce-overhead"; CUDA only)"""
     track: bool = False
     """if toggled, this experiment will be tracked with Weights and Biases (needs `pip install wandb`)"""
     wandb_project_name: str = "fast-slow-sf"
@@ -176,6 +180,8 @@ def validate(args):
         raise ValueError("epsilons must satisfy 0 <= end_e <= start_e <= 1 and 0 <= eval_epsilon <= 1")
     if not 0 <= args.max_slip <= 1 or args.obs_size < 8:
         raise ValueError("--max-slip must be in [0, 1] and --obs-size >= 8")
+    if args.cudagraphs and not (args.cuda and torch.cuda.is_available()):
+        raise ValueError("--cudagraphs needs a CUDA device (and --cuda)")
     if args.track and importlib.util.find_spec("wandb") is None:
         raise ValueError("--track needs Weights and Biases: pip install wandb")
 
@@ -429,6 +435,25 @@ def update_w(data, sf_network, w, w_optimizer):
     return reward_loss.detach()
 
 
+class Compiled:
+    """`fn` under torch.compile, LeanRL's fast path (docs/benchmarks.md#compiled-updates): the same function, the
+    script otherwise unchanged. torch.compile compiles at the first calls (the optimizer's step again once its
+    state exists), so the wall time of each function's first `warmup` calls is kept in `seconds`, left out of SPS."""
+
+    def __init__(self, fn, cudagraphs=False, warmup=3):
+        torch._inductor.config.fallback_random = True  # the plain path's random numbers, not inductor's own
+        self.fn = torch.compile(fn, mode="reduce-overhead" if cudagraphs else None)
+        self.warmup, self.seconds = warmup, 0.0
+
+    def __call__(self, *args):
+        if not self.warmup:
+            return self.fn(*args)
+        tic = time.time()
+        out = self.fn(*args)
+        self.warmup, self.seconds = self.warmup - 1, self.seconds + time.time() - tic
+        return out
+
+
 def segment_of(step, steps_per_task, num_segments):
     """The task segment of the schedule that env step `step` (1-based) belongs to. An evaluation after step
     k * steps_per_task runs the policy trained on segment k - 1 (on its task), so it belongs to segment k - 1."""
@@ -575,6 +600,7 @@ if __name__ == "__main__":
     losses, status, error, env, eval_env = {}, "ok", None, None, None
     global_step, n_updates, eval_time, last_return, start_step = 0, 0, 0.0, None, 0
     start_time, stop_requested = time.time(), False
+    compiled, compile_time = [], 0.0  # --compile: the compiled functions; seconds compiling before a --resume
 
     def request_stop(signum, frame):
         global stop_requested
@@ -593,14 +619,18 @@ if __name__ == "__main__":
 
         sf_network = SFNetwork(obs_shape, n_actions, args.feature_dim, args.hidden_dim).to(device)
         target_network = copy.deepcopy(sf_network)
-        optimizer = torch.optim.Adam(sf_network.parameters(), lr=args.learning_rate)
+        optimizer = torch.optim.Adam(sf_network.parameters(), lr=args.learning_rate,
+                                     capturable=args.cudagraphs)  # Adam's step count on the GPU, for CUDA graphs
         w = torch.rand(args.feature_dim, device=device)  # the authors' init: uniform [0, 1)^d, unit norm
         w = nn.Parameter(w / w.norm())
-        w_optimizer = torch.optim.Adam([w], lr=args.w_learning_rate)
+        w_optimizer = torch.optim.Adam([w], lr=args.w_learning_rate, capturable=args.cudagraphs)
         rb = ReplayBuffer(args.buffer_size, obs_shape, args.n_step, args.gamma, np.random.default_rng(args.seed))
         eval_rng = np.random.default_rng(args.seed + 100)
         stateful = dict(sf_network=sf_network, target_network=target_network, optimizer=optimizer,
                         w_optimizer=w_optimizer, rb=rb)
+        if args.compile or args.cudagraphs:  # the same update functions, compiled (the plain ones are the reference)
+            td_target, update_sf, update_w = compiled = [
+                Compiled(fn, args.cudagraphs) for fn in (td_target, update_sf, update_w)]
         ewc = EWC(list(sf_network.parameters()), args.ewc_lambda, args.ewc_interval, args.ewc_decay)
         stateful["ewc"] = ewc  # the Fisher and the anchor of the whole SF network (encoder, SF head); not w
 
@@ -625,9 +655,9 @@ if __name__ == "__main__":
             w.data.copy_(checkpoint["w"])
             env.unwrapped.load_state_dict(checkpoint["env"])
             eval_env.unwrapped.load_state_dict(checkpoint["eval_env"])
-            (start_step, n_updates, last_return, history, losses, eval_time, elapsed) = (
+            (start_step, n_updates, last_return, history, losses, eval_time, compile_time, elapsed) = (
                 checkpoint["loop"][k] for k in ("global_step", "n_updates", "last_return", "history", "losses",
-                                                "eval_time", "elapsed"))
+                                                "eval_time", "compile_time", "elapsed"))
             start_time, rng = time.time() - elapsed, checkpoint["rng"]
             random.setstate(rng["python"])
             np.random.set_state(rng["numpy"])
@@ -694,7 +724,8 @@ if __name__ == "__main__":
                                 raise RuntimeError(f"non-finite {tag} at step {global_step}: {value.item()}")
                             losses[tag] = value.item()
                             writer.add_scalar(tag, losses[tag], global_step)
-                        sps = int(global_step / (time.time() - start_time - eval_time))
+                        not_training = eval_time + compile_time + sum(fn.seconds for fn in compiled)
+                        sps = int(global_step / (time.time() - start_time - not_training))
                         writer.add_scalar("charts/epsilon", epsilon, global_step)
                         writer.add_scalar("charts/SPS", sps, global_step)
 
@@ -727,7 +758,8 @@ if __name__ == "__main__":
                              cuda=torch.cuda.get_rng_state_all() if device.type == "cuda" else None,
                              eval=eval_rng.bit_generator.state),
                     loop=dict(global_step=global_step, n_updates=n_updates, last_return=last_return, history=history,
-                              losses=losses, eval_time=eval_time, elapsed=time.time() - start_time)))
+                              losses=losses, eval_time=eval_time, elapsed=time.time() - start_time,
+                              compile_time=compile_time + sum(fn.seconds for fn in compiled))))
                 next_checkpoint = (global_step // every + 1) * every
                 checkpoint_due = False
                 if stop_requested:
@@ -746,7 +778,7 @@ if __name__ == "__main__":
         status, error = "failed", f"{type(e).__name__}: {e}"
         raise
     finally:
-        wall_time = time.time() - start_time
+        wall_time, compiling = time.time() - start_time, compile_time + sum(fn.seconds for fn in compiled)
         eval_returns, eval_steps = history["eval_returns"], history["eval_steps"]
         thresholds = {f"steps_to_threshold{suffix}": steps_to_threshold(
             history, args.steps_per_task, len(args.tasks), global_step, args.good_episode_length, length_only)
@@ -754,7 +786,8 @@ if __name__ == "__main__":
         write_summary(run_dir / "summary.json", dict(
             status=status, error=error, final_eval_return=eval_returns[-1] if eval_returns else None,
             auc=float(np.trapezoid(eval_returns, eval_steps)) if eval_returns else None,
-            sps=global_step / max(wall_time - eval_time, 1e-9), wall_time_s=wall_time, eval_time_s=eval_time,
+            sps=global_step / max(wall_time - eval_time - compiling, 1e-9), wall_time_s=wall_time,
+            eval_time_s=eval_time, compile_time_s=compiling,
             global_step=global_step, n_updates=n_updates, device=str(device), losses=losses, physics_errors=0,
             **history, **thresholds, args=dataclasses.asdict(args)))
         writer.close()
