@@ -348,8 +348,8 @@ class ContinualBackprop:
         self.rate, self.maturity, self.decay, self.h, w = replacement_rate, maturity, decay, {}, (nn.Linear, nn.Conv2d)
         self.layers = [(m[i], m[i + 1], next(x for x in m[i + 2:] if isinstance(x, w)), opt) for m, opt in nets
                        for i in range(len(m) - 2) if isinstance(m[i], w) and isinstance(m[i + 1], nn.ReLU)]
-        for _, relu, _, _ in self.layers:  # h of the update's forward (acting, targets, evaluation: under no_grad)
-            relu.register_forward_hook(lambda relu, x, h: self.h.update({relu: h.detach()} if h.requires_grad else {}))
+        for _, relu, _, _ in self.layers:  # |h| of the update's forward, a new tensor: a compiled backward can reuse h
+            relu.register_forward_hook(lambda m, x, h: self.h.update({m: h.detach().abs()} if h.requires_grad else {}))
         self.utility = [torch.zeros(len(layer.weight), device=layer.weight.device) for layer, *_ in self.layers]
         self.age = [torch.zeros_like(u) for u in self.utility]  # updates since the unit's (re)birth; exact to 2^24
         self.accumulated, self.units_replaced = [0.0] * len(self.layers), 0
@@ -359,7 +359,7 @@ class ContinualBackprop:
         for i, (layer, relu, reader, _) in [(i, layer) for i, layer in enumerate(self.layers) if layer[3] is opt]:
             u, age, h, w_out = self.utility[i], self.age[i], self.h[relu], reader.weight
             age += 1  # u <- eta u + (1 - eta) |h| sum_k |w_out,k|, |h| the mean over the minibatch (and pixels)
-            contribution = h.abs().mean([0, *range(2, h.dim())]) * w_out.view(len(w_out), len(u), -1).abs().sum((0, 2))
+            contribution = h.mean([0, *range(2, h.dim())]) * w_out.view(len(w_out), len(u), -1).abs().sum((0, 2))
             u.mul_(self.decay).add_(contribution, alpha=1 - self.decay)
             self.accumulated[i] += self.rate * int((age > self.maturity).sum())  # the expected number, in time
             if k := int(self.accumulated[i]):  # the k least useful mature units, by u / (1 - eta^age), are replaced:
