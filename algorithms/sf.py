@@ -48,6 +48,10 @@ class Args:
     """if toggled, deterministic torch algorithms (`torch.use_deterministic_algorithms`, cudnn, cuBLAS workspace)"""
     cuda: bool = True
     """if toggled, cuda will be enabled when available"""
+    compile: bool = False
+    """if toggled, torch.compile the update functions (opt-in fast path; its compile time is left out of SPS)"""
+    cudagraphs: bool = False
+    """if toggled, also replay the compiled updates as CUDA graphs (mode "reduce-overhead"; CUDA only)"""
     track: bool = False
     """if toggled, this experiment will be tracked with Weights and Biases (needs `pip install wandb`)"""
     wandb_project_name: str = "fast-slow-sf"
@@ -159,6 +163,8 @@ def validate(args):
         raise ValueError(f"--batch-size ({args.batch_size}) must be <= --buffer-size ({args.buffer_size})")
     if not (0 <= args.gamma <= 1 and args.tau <= 1 and 0 <= args.a_max < 1):
         raise ValueError("need 0 <= gamma <= 1, 0 < tau <= 1 and 0 <= a_max < 1")
+    if args.cudagraphs and not (args.cuda and torch.cuda.is_available()):
+        raise ValueError("--cudagraphs needs a CUDA device (and --cuda)")
     if args.track and importlib.util.find_spec("wandb") is None:
         raise ValueError("--track needs Weights and Biases: pip install wandb")
 
@@ -305,6 +311,25 @@ def update_actor(data, actor, sf, w, actor_optimizer):
     return actor_loss.detach()
 
 
+class Compiled:
+    """`fn` under torch.compile, LeanRL's fast path (docs/benchmarks.md#compiled-updates): the same function, the
+    script otherwise unchanged. torch.compile compiles at the first calls (the optimizer's step again once its
+    state exists), so the wall time of each function's first `warmup` calls is kept in `seconds`, left out of SPS."""
+
+    def __init__(self, fn, cudagraphs=False, warmup=3):
+        torch._inductor.config.fallback_random = True  # the plain path's random numbers, not inductor's own
+        self.fn = torch.compile(fn, mode="reduce-overhead" if cudagraphs else None)
+        self.warmup, self.seconds = warmup, 0.0
+
+    def __call__(self, *args):
+        if not self.warmup:
+            return self.fn(*args)
+        tic = time.time()
+        out = self.fn(*args)
+        self.warmup, self.seconds = self.warmup - 1, self.seconds + time.time() - tic
+        return out
+
+
 def soft_update(net, target, tau):
     with torch.no_grad():
         for p, tp in zip(net.parameters(), target.parameters()):
@@ -421,6 +446,7 @@ if __name__ == "__main__":
     global_step, n_updates, actor_loss, eval_time, last_return, start_step = 0, 0, None, 0.0, None, 0
     reward_loss = None
     start_time, stop_requested = time.time(), False
+    compiled, compile_time = [], 0.0  # --compile: the compiled functions; seconds compiling before a --resume
 
     def request_stop(signum, frame):
         global stop_requested
@@ -442,12 +468,16 @@ if __name__ == "__main__":
         sf = SFNetwork(obs_dim, act_dim, args.feature_dim, args.hidden_dim).to(device)
         w = nn.Parameter(torch.randn(args.feature_dim, device=device))  # reward weights, N(0, I)
         target_actor, target_heads = copy.deepcopy(actor), copy.deepcopy(sf.heads)  # no target feature net
-        q_optimizer = optim.Adam(list(sf.parameters()), lr=args.learning_rate)
-        actor_optimizer = optim.Adam(list(actor.parameters()), lr=args.learning_rate)
-        w_optimizer = optim.Adam([w], lr=args.w_learning_rate)
+        q_optimizer = optim.Adam(list(sf.parameters()), lr=args.learning_rate,
+                                 capturable=args.cudagraphs)  # Adam's step count on the GPU, for CUDA graphs
+        actor_optimizer = optim.Adam(list(actor.parameters()), lr=args.learning_rate, capturable=args.cudagraphs)
+        w_optimizer = optim.Adam([w], lr=args.w_learning_rate, capturable=args.cudagraphs)
         rb = ReplayBuffer(args.buffer_size, obs_dim, act_dim, args.n_step, args.gamma, args.seed)
         stateful = dict(actor=actor, sf=sf, target_actor=target_actor, target_heads=target_heads,
                         q_optimizer=q_optimizer, actor_optimizer=actor_optimizer, w_optimizer=w_optimizer, rb=rb)
+        if args.compile or args.cudagraphs:  # the same update functions, compiled (the plain ones are the reference)
+            td_target, update_sf, update_w, update_actor = compiled = [
+                Compiled(fn, args.cudagraphs) for fn in (td_target, update_sf, update_w, update_actor)]
 
         def policy(obs):
             with torch.no_grad():
@@ -475,9 +505,9 @@ if __name__ == "__main__":
             env.unwrapped.load_state_dict(checkpoint["env"])
             eval_env.unwrapped.load_state_dict(checkpoint["eval_env"])
             (start_step, n_updates, actor_loss, last_return, eval_steps, eval_returns, losses, eval_time,
-             elapsed, reward_loss) = (checkpoint["loop"][k] for k in (
+             compile_time, elapsed, reward_loss) = (checkpoint["loop"][k] for k in (
                  "global_step", "n_updates", "actor_loss", "last_return", "eval_steps", "eval_returns", "losses",
-                 "eval_time", "elapsed", "reward_loss"))
+                 "eval_time", "compile_time", "elapsed", "reward_loss"))
             start_time, rng = time.time() - elapsed, checkpoint["rng"]
             random.setstate(rng["python"])
             np.random.set_state(rng["numpy"])
@@ -547,7 +577,8 @@ if __name__ == "__main__":
                             raise RuntimeError(f"non-finite {tag} at step {global_step}: {value.item()}")
                         losses[tag] = value.item()
                         writer.add_scalar(tag, losses[tag], global_step)
-                    sps = int(global_step / (time.time() - start_time - eval_time))
+                    not_training = eval_time + compile_time + sum(fn.seconds for fn in compiled)
+                    sps = int(global_step / (time.time() - start_time - not_training))
                     writer.add_scalar("charts/SPS", sps, global_step)
 
             if global_step % args.eval_frequency == 0 or global_step == args.total_timesteps:
@@ -570,7 +601,8 @@ if __name__ == "__main__":
                     loop=dict(global_step=global_step, n_updates=n_updates, actor_loss=actor_loss,
                               reward_loss=reward_loss,
                               last_return=last_return, eval_steps=eval_steps, eval_returns=eval_returns, losses=losses,
-                              eval_time=eval_time, elapsed=time.time() - start_time)))
+                              eval_time=eval_time, compile_time=compile_time + sum(fn.seconds for fn in compiled),
+                              elapsed=time.time() - start_time)))
                 next_checkpoint = (global_step // every + 1) * every
                 checkpoint_due = False
                 if stop_requested:
@@ -591,11 +623,12 @@ if __name__ == "__main__":
         status, error = "failed", f"{type(e).__name__}: {e}"
         raise
     finally:
-        wall_time = time.time() - start_time
+        wall_time, compiling = time.time() - start_time, compile_time + sum(fn.seconds for fn in compiled)
         write_summary(run_dir / "summary.json", dict(
             status=status, error=error, final_eval_return=eval_returns[-1] if eval_returns else None,
             auc=float(np.trapezoid(eval_returns, eval_steps)) if eval_returns else None,
-            sps=global_step / max(wall_time - eval_time, 1e-9), wall_time_s=wall_time, eval_time_s=eval_time,
+            sps=global_step / max(wall_time - eval_time - compiling, 1e-9), wall_time_s=wall_time,
+            eval_time_s=eval_time, compile_time_s=compiling,
             global_step=global_step, n_updates=n_updates, device=str(device), losses=losses,
             physics_errors=env.unwrapped.physics_errors if env else 0,
             eval_physics_errors=eval_env.unwrapped.physics_errors if eval_env else 0,
