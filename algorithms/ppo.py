@@ -49,6 +49,10 @@ class Args:
     """if toggled, deterministic torch algorithms (`torch.use_deterministic_algorithms`, cudnn, cuBLAS workspace)"""
     cuda: bool = True
     """if toggled, cuda will be enabled when available"""
+    compile: bool = False
+    """if toggled, torch.compile the update and the rollout's action step (opt-in; compile time left out of SPS)"""
+    cudagraphs: bool = False
+    """if toggled, also replay the compiled functions as CUDA graphs (mode "reduce-overhead"; CUDA only)"""
     track: bool = False
     """if toggled, this experiment will be tracked with Weights and Biases (needs `pip install wandb`)"""
     wandb_project_name: str = "fast-slow-sf"
@@ -153,6 +157,8 @@ def validate(args):
                          f"--num-steps ({batch_size})")
     if not (0 <= args.gamma <= 1 and 0 <= args.gae_lambda <= 1 and 0 <= args.a_max < 1):
         raise ValueError("need 0 <= gamma <= 1, 0 <= gae_lambda <= 1 and 0 <= a_max < 1")
+    if args.cudagraphs and not (args.cuda and torch.cuda.is_available()):
+        raise ValueError("--cudagraphs needs a CUDA device (and --cuda)")
     if args.track and importlib.util.find_spec("wandb") is None:
         raise ValueError("--track needs Weights and Biases: pip install wandb")
 
@@ -277,6 +283,25 @@ def update_agent(mb, agent, optimizer, args):
     nn.utils.clip_grad_norm_(agent.parameters(), args.max_grad_norm)
     optimizer.step()
     return stats
+
+
+class Compiled:
+    """`fn` under torch.compile, LeanRL's fast path (docs/benchmarks.md#compiled-updates): the same function, the
+    script otherwise unchanged. torch.compile compiles at the first calls (the optimizer's step again once its
+    state exists), so the wall time of each function's first `warmup` calls is kept in `seconds`, left out of SPS."""
+
+    def __init__(self, fn, cudagraphs=False, warmup=3):
+        torch._inductor.config.fallback_random = True  # the plain path's random numbers, not inductor's own
+        self.fn = torch.compile(fn, mode="reduce-overhead" if cudagraphs else None)
+        self.warmup, self.seconds = warmup, 0.0
+
+    def __call__(self, *args):
+        if not self.warmup:
+            return self.fn(*args)
+        tic = time.time()
+        out = self.fn(*args)
+        self.warmup, self.seconds = self.warmup - 1, self.seconds + time.time() - tic
+        return out
 
 
 def start_episode(env, scale):
@@ -405,6 +430,7 @@ if __name__ == "__main__":
     eval_steps, eval_returns, losses, status, error, train_envs, eval_env = [], [], {}, "ok", None, [], None
     global_step, n_updates, iteration, eval_time, last_return, start_iteration = 0, 0, 0, 0.0, None, 0
     start_time, stop_requested = time.time(), False
+    compiled, compile_time = [], 0.0  # --compile: the compiled functions; seconds compiling before a --resume
 
     def request_stop(signum, frame):
         global stop_requested
@@ -426,9 +452,15 @@ if __name__ == "__main__":
         drift, block = copy.deepcopy(train_envs[0].unwrapped.drift), args.episodes_per_change * EPISODE_STEPS
 
         agent = Agent(obs_dim, act_dim, args.hidden_dim).to(device)
-        optimizer = optim.Adam(agent.parameters(), lr=args.learning_rate, eps=1e-5)
+        # --compile: the lr a tensor, annealed in place (a new float each iteration would compile the step again)
+        lr = torch.tensor(args.learning_rate, device=device) if args.compile or args.cudagraphs else args.learning_rate
+        optimizer = optim.Adam(agent.parameters(), lr=lr, eps=1e-5,
+                               capturable=args.cudagraphs)  # Adam's step count on the GPU, for CUDA graphs
         obs_rms = RunningMeanStd(obs_dim)
         stateful = dict(agent=agent, optimizer=optimizer, obs_rms=obs_rms)
+        act = agent.get_action_and_value  # the rollout's action step, once per env step
+        if args.compile or args.cudagraphs:  # the same functions, compiled (the plain ones are the reference)
+            update_agent, act = compiled = [Compiled(fn, args.cudagraphs) for fn in (update_agent, act)]
 
         def policy(obs):  # evaluation: the mean action, observations normalised with the frozen statistics
             with torch.no_grad():
@@ -478,9 +510,9 @@ if __name__ == "__main__":
             if not np.array_equal(raw_obs, checkpoint["raw_obs"]):
                 raise RuntimeError("replaying the running episodes did not reproduce the checkpoint's observations")
             (start_iteration, global_step, n_updates, last_return, eval_steps, eval_returns, losses, eval_time,
-             episode_returns, episode_lengths, elapsed) = (checkpoint["loop"][k] for k in (
+             episode_returns, episode_lengths, compile_time, elapsed) = (checkpoint["loop"][k] for k in (
                 "iteration", "global_step", "n_updates", "last_return", "eval_steps", "eval_returns", "losses",
-                "eval_time", "episode_returns", "episode_lengths", "elapsed"))
+                "eval_time", "episode_returns", "episode_lengths", "compile_time", "elapsed"))
             start_time, rng = time.time() - elapsed, checkpoint["rng"]
             random.setstate(rng["python"])
             np.random.set_state(rng["numpy"])
@@ -499,14 +531,16 @@ if __name__ == "__main__":
         for iteration in range(start_iteration + 1, num_iterations + 1):
             # Annealing the rate if instructed to do so.
             if args.anneal_lr:
-                optimizer.param_groups[0]["lr"] = (1.0 - (iteration - 1.0) / num_iterations) * args.learning_rate
+                lr = (1.0 - (iteration - 1.0) / num_iterations) * args.learning_rate
+                group = optimizer.param_groups[0]
+                group["lr"] = group["lr"].fill_(lr) if torch.is_tensor(group["lr"]) else lr
 
             for step in range(args.num_steps):
                 global_step += args.num_envs
                 obs[step] = next_obs
                 # ALGO LOGIC: action logic
                 with torch.no_grad():
-                    action, logprob, _, value = agent.get_action_and_value(next_obs)
+                    action, logprob, _, value = act(next_obs)
                 values[step], actions[step], logprobs[step] = value, action, logprob
 
                 clipped = action.clamp(-1.0, 1.0).cpu().numpy()  # the stored action keeps its log-prob
@@ -563,7 +597,7 @@ if __name__ == "__main__":
                     mb_inds = torch.as_tensor(b_inds[start:start + minibatch_size], device=device)
                     stats = update_agent({k: v[mb_inds] for k, v in b.items()}, agent, optimizer, args)
                     n_updates += 1
-                    clipfracs.append(stats["clipfrac"])
+                    clipfracs.append(stats["clipfrac"].clone())  # (a CUDA graph's next replay overwrites it)
                 if args.target_kl is not None and stats["approx_kl"] > args.target_kl:
                     break
 
@@ -582,7 +616,8 @@ if __name__ == "__main__":
             writer.add_scalar("losses/explained_variance", explained_var, global_step)
             writer.add_scalar("charts/learning_rate", optimizer.param_groups[0]["lr"], global_step)
             writer.add_scalar("drift/value", train_envs[0].unwrapped.drift_state()["drift"], global_step)
-            sps = int(global_step / (time.time() - start_time - eval_time))
+            not_training = eval_time + compile_time + sum(fn.seconds for fn in compiled)
+            sps = int(global_step / (time.time() - start_time - not_training))
             writer.add_scalar("charts/SPS", sps, global_step)
 
             if global_step == final_step:
@@ -601,6 +636,7 @@ if __name__ == "__main__":
                     loop=dict(iteration=iteration, global_step=global_step, n_updates=n_updates,
                               last_return=last_return, eval_steps=eval_steps, eval_returns=eval_returns, losses=losses,
                               eval_time=eval_time, episode_returns=episode_returns, episode_lengths=episode_lengths,
+                              compile_time=compile_time + sum(fn.seconds for fn in compiled),
                               elapsed=time.time() - start_time)))
                 next_checkpoint = (global_step // every + 1) * every
                 if stop_requested:
@@ -618,11 +654,12 @@ if __name__ == "__main__":
         status, error = "failed", f"{type(e).__name__}: {e}"
         raise
     finally:
-        wall_time = time.time() - start_time
+        wall_time, compiling = time.time() - start_time, compile_time + sum(fn.seconds for fn in compiled)
         write_summary(run_dir / "summary.json", dict(
             status=status, error=error, final_eval_return=eval_returns[-1] if eval_returns else None,
             auc=float(np.trapezoid(eval_returns, eval_steps)) if eval_returns else None,
-            sps=global_step / max(wall_time - eval_time, 1e-9), wall_time_s=wall_time, eval_time_s=eval_time,
+            sps=global_step / max(wall_time - eval_time - compiling, 1e-9), wall_time_s=wall_time,
+            eval_time_s=eval_time, compile_time_s=compiling,
             global_step=global_step, env_samples=global_step,
             n_updates=n_updates, device=str(device), losses=losses,
             physics_errors=sum(env.unwrapped.physics_errors for env in train_envs),

@@ -421,6 +421,17 @@ def test_smoke_run(script, drift, tmp_path_factory):
 
 
 @pytest.mark.slow
+@pytest.mark.parametrize("script", ["td3", "td3_sc"])  # the family's base and its SC sibling (the fused chain step)
+def test_compile_gives_the_plain_numbers(script, tmp_path_factory):
+    """--compile: the same update functions under torch.compile, its compile time reported and left out of SPS."""
+    plain = tiny_run(script, "periodic", tmp_path_factory, ["--save-model"])[2]  # the smoke run's
+    _, _, s = tiny_run(script, "periodic", tmp_path_factory, ["--compile"])
+    assert s["status"] == "ok" and s["compile_time_s"] > 0 and plain["compile_time_s"] == 0
+    assert s["losses"] == pytest.approx(plain["losses"], rel=1e-4)
+    assert s["n_updates"] == plain["n_updates"] and s["eval_steps"] == plain["eval_steps"]
+
+
+@pytest.mark.slow
 @pytest.mark.parametrize("script", SCRIPTS)
 def test_banner_and_last_line(script, tmp_path_factory):
     proc, run_dir, _ = tiny_run(script, "periodic", tmp_path_factory, ["--save-model"])
@@ -545,6 +556,10 @@ def test_sc_checkpoint_holds_the_chain_of_exactly_the_right_params(uninterrupted
     ("sf", ["--w-train-frequency", "3"], "error: --w-train-frequency (3) must be a multiple of --train-frequency"),
     ("td3", ["--resume", "no/such/run"], "error: --resume no/such/run: no checkpoint.pt in that folder"),
     ("td3", ["--drift", "sideways"], "invalid choice 'sideways' for argument '--drift'"),  # tyro: the choices
+    pytest.param("td3_sc", ["--cudagraphs"], "error: --cudagraphs needs a CUDA device (and --cuda)",
+                 marks=pytest.mark.skipif(torch.cuda.is_available(), reason="CUDA is available here")),
+    pytest.param("sf", ["--cudagraphs"], "error: --cudagraphs needs a CUDA device (and --cuda)",
+                 marks=pytest.mark.skipif(torch.cuda.is_available(), reason="CUDA is available here")),
 ])
 def test_bad_input_one_line_exit_2_no_run_folder(script, args, message, tmp_path):
     proc, dirs = run_script(script, ["--env-id", "cheetah", *args], tmp_path / "runs", timeout=120)

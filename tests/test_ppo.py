@@ -258,6 +258,19 @@ def test_ctrl_c_mid_episode_checkpoints_and_resumes_to_the_same_numbers(tmp_path
 
 
 @pytest.mark.slow
+def test_compile_gives_the_plain_numbers(tmp_path_factory):
+    """--compile: the update and the rollout's action step under torch.compile. Two iterations (the lr annealed
+    once): float rounding differences grow through the on-policy rollouts, iteration after iteration."""
+    short = ["--total-timesteps", "1024"]  # later flags win in tyro
+    plain = tiny_run("periodic", tmp_path_factory, short)[2]
+    s = tiny_run("periodic", tmp_path_factory, [*short, "--compile"])[2]
+    assert s["status"] == "ok" and s["compile_time_s"] > 0 and plain["compile_time_s"] == 0
+    assert s["n_updates"] == plain["n_updates"] == 16
+    # the policy loss and the KL estimates are small differences of near-equal terms: to 1e-7 absolute
+    assert s["losses"] == pytest.approx(plain["losses"], rel=1e-4, abs=1e-7)
+
+
+@pytest.mark.slow
 def test_bad_input_one_line_exit_2_no_run_folder(tmp_path):
     proc, dirs = run_script("ppo", [*TINY, "--num-minibatches", "3"], tmp_path / "runs", timeout=120)
     assert proc.returncode == 2, proc.stderr[-2000:]
