@@ -387,11 +387,15 @@ class Recall(nn.Module):
         self.rows = {name: col.view(len(col), *p.shape) for (name, _), col, p in zip(  # views into flat, by name
             net.named_parameters(), self.flat.split([p.numel() for p in params], 1), params)}
 
-    def forward(self, net, psi, w, args, kwargs):
+    @torch.compiler.disable  # run as is under --compile: traced, hidden._version is a stale compile-time value
+    def sync(self):
         self.flat[0].copy_(self.consolidation.live)  # u_1; u_2..u_K once after each change (always in place)
         if self.version != self.consolidation.hidden._version:
             self.flat[1:].copy_(self.consolidation.hidden)
             self.version = self.consolidation.hidden._version
+
+    def forward(self, net, psi, w, args, kwargs):
+        self.sync()
         chain = torch.func.vmap(lambda p: torch.func.functional_call(net, p, args, {**kwargs, "sfs": True}))(self.rows)
         d = F.layer_norm(chain[1:] - chain[:-1], chain.shape[-1:])  # (K-1, ..., d)
         alpha = torch.softmax(self.key(d) @ self.query(w) / self.query.out_features**0.5, dim=0)  # over k = 2..K

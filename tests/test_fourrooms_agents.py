@@ -658,6 +658,8 @@ def test_save_model_writes_the_live_parameters_only(dqn_sf, reference):
 @pytest.mark.parametrize("extra, message", [
     (["--batch-size", "2000"], "error: --batch-size (2000) must be <= --buffer-size (1000)"),
     (["--resume", "no/such/run"], "error: --resume no/such/run: no checkpoint.pt in that folder"),
+    pytest.param(["--cudagraphs"], "error: --cudagraphs needs a CUDA device (and --cuda)",
+                 marks=pytest.mark.skipif(torch.cuda.is_available(), reason="CUDA is available here")),
 ])
 def test_bad_input_is_one_line_and_exit_2(extra, message, tmp_path):
     proc, dirs = run_script("dqn_sf_sc", [*TINY, *extra], tmp_path / "runs")

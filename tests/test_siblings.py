@@ -29,7 +29,7 @@ EDITABLE = {  # (base, sibling): the base lines (by a piece of their text) that 
     ("sf_sc.py", "sf_sc_xattn.py"): ("def forward(self, x, a, w", "return tuple(head(h) @ w", "args.consolidation_lr,",
                                      64),  # + Recall.sync, as is under --compile
     ("dqn_sf_sc.py", "dqn_sf_sc_xattn.py"): ("def forward(self, x, w", "return self.sf(x, w) @ w",
-                                             "args.c1, args.consolidation_lr, fused", 60),
+                                             "args.c1, args.consolidation_lr, fused", 64),
 }
 
 
