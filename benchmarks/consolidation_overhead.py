@@ -98,7 +98,7 @@ def sps_ratio(device=torch.device("cpu"), ks=(3, 6, 9), reps=5, steps=6000, comp
     >= 0.97 compiled."""
     import tempfile
 
-    from script_sps import family_flags, sps
+    from script_sps import family_flags, sps, warmup_steps
 
     flags = family_flags("bodies", steps, device.type == "cuda") + (["--compile"] if compile else [])
     configs = [("sf", [])] + [(f"sf_sc K={K}", ["--num-consolidation-variables", str(K)]) for K in ks]
@@ -108,7 +108,7 @@ def sps_ratio(device=torch.device("cpu"), ks=(3, 6, 9), reps=5, steps=6000, comp
     with tempfile.TemporaryDirectory() as tmp:
         for rep in range(reps):
             for name, extra in configs:
-                results[name].append(sps(name.split()[0], flags + extra, tmp))
+                results[name].append(sps(name.split()[0], flags + extra, tmp, warmup_steps("bodies")))
                 print(f"  round {rep + 1}: {name:10s} {results[name][-1]:7.1f} SPS", flush=True)
     ratios = {K: [m / b for m, b in zip(results[f"sf_sc K={K}"], results["sf"])] for K in ks}
     print(f"{'config':10s} {'median SPS':>10s} {'ratio':>6s} {'min':>6s} {'max':>6s}  (ratio: median over rounds)")

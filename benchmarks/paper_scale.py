@@ -3,9 +3,9 @@
 Paper sizes are the scripts' defaults: the bodies on humanoid (hidden 1024, batch 1024, an update every 2 env
 steps), four rooms at 84x84 (batch 32, an update every 16 env steps), SC at K = 9 and also K = 3 and 6 for
 sf_sc / dqn_sf_sc. Only the start of learning is shortened (`--learning-starts`) and each run is cut to a few
-hundred updates; evaluation runs once, at the end. The SPS of a run is that of its steady training phase: env
-steps per second from the `charts/SPS` point logged at update 100 (compiling, if any, and the random-action
-steps are before it) to the end of training (the last TensorBoard point, less the final evaluation's time).
+hundred updates; evaluation runs once, at the end. The SPS of a run is that of its steady training phase
+(script_sps.training_sps, from TensorBoard wall times): from update 50 (compiling, if any, and the random-action
+steps are before it; PPO: from its second iteration) to the end of training, the final evaluation left out.
 
 Modes: plain (the reference code), compile (`--compile`: the update functions under torch.compile, the fused
 consolidation step), cudagraphs (`--compile --cudagraphs`, CUDA only). The paper's FPS (four rooms on an A100,
@@ -24,6 +24,8 @@ import sys
 import tempfile
 import time
 from pathlib import Path
+
+from script_sps import training_sps
 
 ROOT = Path(__file__).resolve().parent.parent
 BODIES = ["td3", "td3_sc", "td3_ewc", "td3_cbp", "td3_plast", "sf", "sf_sc", "sf_ewc", "sf_sc_xattn", "ppo"]
@@ -50,36 +52,23 @@ def flags(script, K, updates, learning_starts, cuda):
     if hasattr(args, "num_consolidation_variables"):
         common += ["--num-consolidation-variables", str(K)]
     if script == "ppo":  # on-policy: SPS points once an iteration; updates = iterations here
-        steps = args.num_envs * args.num_steps * max(3, updates // 100 + 2)
+        iteration = args.num_envs * args.num_steps
+        steps = iteration * max(3, updates // 100 + 2)
         return common + ["--env-id", "humanoid", "--total-timesteps", str(steps), "--eval-frequency", str(steps),
-                         "--eval-episodes", "1"], steps
+                         "--eval-episodes", "1"], steps, iteration  # the first iteration compiles
     start = max(learning_starts, args.batch_size)
     steps = start + updates * args.train_frequency
+    after = start + 50 * args.train_frequency  # the first 50 updates: compiling, if any
     if script in BODIES:
         return common + ["--env-id", "humanoid", "--drift", "periodic", "--learning-starts", str(start),
                          "--total-timesteps", str(steps), "--buffer-size", str(steps),
-                         "--eval-frequency", str(steps), "--eval-episodes", "1"], steps
+                         "--eval-frequency", str(steps), "--eval-episodes", "1"], steps, after
     return common + ["--learning-starts", str(start), "--total-timesteps", str(steps), "--steps-per-task",
                      str(steps), "--start-e", "0.1", "--end-e", "0.1", "--eval-frequency", str(steps),
-                     "--eval-steps", "1"], steps
+                     "--eval-steps", "1"], steps, after
 
 
-def steady_sps(run_dir, skip):
-    """Env steps per second from charts/SPS point number `skip` (the first is at update 100; PPO's first, after
-    its first iteration, is skipped: compiling is in it) to the end of training, from the TensorBoard events'
-    wall times (the final evaluation's time taken out)."""
-    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
-
-    events = EventAccumulator(str(run_dir), size_guidance={"scalars": 0})
-    events.Reload()
-    points = events.Scalars("charts/SPS")
-    summary = json.loads((Path(run_dir) / "summary.json").read_text())
-    first = points[skip]
-    end = max(e.wall_time for tag in events.Tags()["scalars"] for e in events.Scalars(tag))
-    return (summary["global_step"] - first.step) / (end - summary["eval_time_s"] - first.wall_time), summary
-
-
-def run(script, extra, workdir):
+def run(script, extra, workdir, after):
     env = {key: value for key, value in os.environ.items() if key != "PYTHONPATH"}
     with tempfile.TemporaryDirectory(dir=workdir) as runs:
         tic = time.time()
@@ -89,7 +78,8 @@ def run(script, extra, workdir):
         if result.returncode:
             return None, None, f"exit {result.returncode}: {result.stderr.strip().splitlines()[-1:]}"
         (run_dir,) = Path(runs).iterdir()
-        sps, summary = steady_sps(run_dir, skip=1 if script == "ppo" else 0)
+        summary = json.loads((run_dir / "summary.json").read_text())
+        sps = training_sps(run_dir, after)
         return sps, summary, f"{time.time() - tic:.0f} s"
 
 
@@ -113,8 +103,8 @@ def main():
         for script in cli.scripts:
             for K in K_SWEEP.get(script, (9,)):
                 for mode in cli.modes:
-                    extra, steps = flags(script, K, cli.updates, cli.learning_starts, cli.cuda)
-                    sps, summary, note = run(script, extra + MODES[mode], workdir)
+                    extra, steps, after = flags(script, K, cli.updates, cli.learning_starts, cli.cuda)
+                    sps, summary, note = run(script, extra + MODES[mode], workdir, after)
                     paper = PAPER_FPS.get((script, K), "")
                     compile_s = summary.get("compile_time_s", 0.0) if summary else None
                     sc = "--num-consolidation-variables" in extra

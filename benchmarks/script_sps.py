@@ -1,8 +1,9 @@
 """Training throughput of algorithm scripts side by side: SPS of each method against its base, in one run.
 
 Each script runs as a user runs it, one at a time, interleaved (base, method, base, method, ... per round) so that
-a change of machine load hits all of them; SPS is each run's summary.json `sps` (env steps per second of the
-training loop; evaluation and, with --compile, compiling excluded). Each round gives a ratio method / base of two
+a change of machine load hits all of them; SPS is that of each run's training loop once it runs steadily
+(training_sps: from TensorBoard wall times, start-up, the first updates, where --compile compiles, and the final
+evaluation left out; a short four-rooms run spends a large part of its wall time starting up). Each round gives a ratio method / base of two
 runs side by side; printed: the median over rounds, its min and max, and every round's ratio.
 
 Families (the config every run of a family shares):
@@ -11,7 +12,7 @@ Families (the config every run of a family shares):
              paper run), learning from step 50, a one-step evaluation at the end
 
     python benchmarks/script_sps.py --family bodies --pairs td3:td3_sc sf:sf_sc [--reps 2] [--steps 6000]
-    python benchmarks/script_sps.py --family fourrooms --pairs dqn_sf:dqn_sf_sc --steps 500
+    python benchmarks/script_sps.py --family fourrooms --pairs dqn_sf:dqn_sf_sc --steps 2000
     python benchmarks/script_sps.py --family bodies --pairs sf:sf_sc --extra "--num-consolidation-variables 3"
     python benchmarks/script_sps.py --family bodies --pairs td3:td3 sf:sf --extra "--compile"  # compiled / plain
     python benchmarks/script_sps.py --family bodies --pairs sf:sf_sc --base-extra "--compile" --extra "--compile"
@@ -40,14 +41,36 @@ def family_flags(family, steps, cuda):
                      "--eval-frequency", str(steps), "--eval-steps", "1"]
 
 
-def sps(script, flags, workdir):
-    """Run algorithms/<script>.py once with `flags`; its summary's training SPS."""
+def training_sps(run_dir, after):
+    """Env steps per second of a finished run's training loop, from the TensorBoard wall times of its drift/value
+    points (logged every 100 env steps and at episode ends): from the first point at or after env step `after`
+    to the last. Start-up (imports, env and network building), the first updates (where --compile compiles)
+    and the final evaluation (after the last point) are left out, unlike the summary's `sps`."""
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    events = EventAccumulator(str(run_dir), size_guidance={"scalars": 0})
+    events.Reload()
+    points = [e for e in events.Scalars("drift/value") if e.step >= after]
+    if len(points) < 2 or points[-1].step == points[0].step:
+        raise RuntimeError(f"{run_dir}: fewer than two drift/value points after step {after}; run longer")
+    return (points[-1].step - points[0].step) / (points[-1].wall_time - points[0].wall_time)
+
+
+def warmup_steps(family):
+    """Env steps before training_sps starts counting: learning starts, then ~10 updates (compiling, if any)."""
+    return 1000 + 200 if family == "bodies" else 50 + 400
+
+
+def sps(script, flags, workdir, after):
+    """Run algorithms/<script>.py once with `flags`; the training SPS of its loop after env step `after`."""
     env = {key: value for key, value in os.environ.items() if key != "PYTHONPATH"}
     with tempfile.TemporaryDirectory(dir=workdir) as runs:
         subprocess.run([sys.executable, str(ROOT / "algorithms" / f"{script}.py"), *flags, "--runs-dir", runs],
                        check=True, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
         (summary,) = Path(runs).glob("*/summary.json")
-        return json.loads(summary.read_text())["sps"]
+        if json.loads(summary.read_text())["status"] != "ok":
+            raise RuntimeError(f"{script} {' '.join(flags)}: status {json.loads(summary.read_text())['status']}")
+        return training_sps(summary.parent, after)
 
 
 def main():
@@ -55,7 +78,7 @@ def main():
     parser.add_argument("--family", choices=("bodies", "fourrooms"), required=True)
     parser.add_argument("--pairs", nargs="+", required=True, help="base:method pairs of script names")
     parser.add_argument("--reps", type=int, default=5, help="interleaved rounds")
-    parser.add_argument("--steps", type=int, default=None, help="env steps a run (bodies 6000, fourrooms 500)")
+    parser.add_argument("--steps", type=int, default=None, help="env steps a run (bodies 6000, fourrooms 2000)")
     parser.add_argument("--extra", default="", help="more flags for the method runs, one quoted string")
     parser.add_argument("--base-extra", default="", help="more flags for the base runs, one quoted string")
     parser.add_argument("--cuda", action="store_true")
@@ -63,7 +86,7 @@ def main():
     pairs = [tuple(pair.split(":")) for pair in cli.pairs]
     if any(len(pair) != 2 for pair in pairs):
         parser.error("--pairs takes base:method, e.g. td3:td3_sc")
-    steps = cli.steps or (6000 if cli.family == "bodies" else 500)
+    steps = cli.steps or (6000 if cli.family == "bodies" else 2000)
     flags = family_flags(cli.family, steps, cli.cuda)
     # a config is a script and its extra flags: td3:td3 --extra "--compile" compares a script with itself compiled
     pairs = [((base, cli.base_extra), (method, cli.extra)) for base, method in pairs]
@@ -74,7 +97,7 @@ def main():
         for rep in range(cli.reps):
             for config in configs:
                 script, extra = config
-                results[config].append(sps(script, flags + shlex.split(extra), workdir))
+                results[config].append(sps(script, flags + shlex.split(extra), workdir, warmup_steps(cli.family)))
                 print(f"round {rep + 1}/{cli.reps} {label[config]:28s} {results[config][-1]:8.1f} SPS", flush=True)
     print(f"\n{cli.family}, {steps} env steps a run, {cli.reps} interleaved rounds, "
           f"{'cuda' if cli.cuda else 'cpu'}, OMP_NUM_THREADS={os.environ.get('OMP_NUM_THREADS', 'unset')}")
