@@ -621,7 +621,7 @@ if __name__ == "__main__":
         env = envs.make_env(args.env_id, args.drift, args.severity, args.seed, **env_kwargs)
         eval_env = envs.make_env(args.env_id, args.drift, args.severity, args.seed + 100, **env_kwargs)
         env.action_space.seed(args.seed)
-        obs_shape, n_actions = env.observation_space.shape, env.action_space.n
+        obs_shape, n_actions = env.observation_space.shape, int(env.action_space.n)  # a Python int, for torch.compile
 
         sf_network = SFNetwork(obs_shape, n_actions, args.feature_dim, args.hidden_dim).to(device)
         target_network = copy.deepcopy(sf_network)
