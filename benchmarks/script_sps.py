@@ -13,9 +13,9 @@ Families (the config every run of a family shares):
 
     python benchmarks/script_sps.py --family bodies --pairs td3:td3_sc sf:sf_sc [--reps 2] [--steps 6000]
     python benchmarks/script_sps.py --family fourrooms --pairs dqn_sf:dqn_sf_sc --steps 2000
-    python benchmarks/script_sps.py --family bodies --pairs sf:sf_sc --extra "--num-consolidation-variables 3"
-    python benchmarks/script_sps.py --family bodies --pairs td3:td3 sf:sf --extra "--compile"  # compiled / plain
-    python benchmarks/script_sps.py --family bodies --pairs sf:sf_sc --base-extra "--compile" --extra "--compile"
+    python benchmarks/script_sps.py --family bodies --pairs sf:sf_sc --extra="--num-consolidation-variables 3"
+    python benchmarks/script_sps.py --family bodies --pairs td3:td3 sf:sf --extra=--compile  # compiled / plain
+    python benchmarks/script_sps.py --family bodies --pairs sf:sf_sc --base-extra=--compile --extra=--compile
 """
 import argparse
 import json
@@ -79,8 +79,8 @@ def main():
     parser.add_argument("--pairs", nargs="+", required=True, help="base:method pairs of script names")
     parser.add_argument("--reps", type=int, default=5, help="interleaved rounds")
     parser.add_argument("--steps", type=int, default=None, help="env steps a run (bodies 6000, fourrooms 2000)")
-    parser.add_argument("--extra", default="", help="more flags for the method runs, one quoted string")
-    parser.add_argument("--base-extra", default="", help="more flags for the base runs, one quoted string")
+    parser.add_argument("--extra", default="", help="more flags for the method runs: --extra=\"FLAGS\"")
+    parser.add_argument("--base-extra", default="", help="more flags for the base runs: --base-extra=\"FLAGS\"")
     parser.add_argument("--cuda", action="store_true")
     cli = parser.parse_args()
     pairs = [tuple(pair.split(":")) for pair in cli.pairs]
@@ -88,7 +88,7 @@ def main():
         parser.error("--pairs takes base:method, e.g. td3:td3_sc")
     steps = cli.steps or (6000 if cli.family == "bodies" else 2000)
     flags = family_flags(cli.family, steps, cli.cuda)
-    # a config is a script and its extra flags: td3:td3 --extra "--compile" compares a script with itself compiled
+    # a config is a script and its extra flags: td3:td3 --extra=--compile compares a script with itself compiled
     pairs = [((base, cli.base_extra), (method, cli.extra)) for base, method in pairs]
     configs = list(dict.fromkeys(config for pair in pairs for config in pair))
     label = {config: " ".join(part for part in config if part) for config in configs}
