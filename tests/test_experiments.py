@@ -150,6 +150,16 @@ def test_every_paper_grid_loads():
         assert sweep.load_grid(path), path
 
 
+def test_reproduction_pilot_is_the_grid_at_another_seed():
+    """docs/reproduction.md: 14 cells x seeds 2-4, and the pilot the same cells at seed 1, the same flags."""
+    grid, pilot = (sweep.load_grid(ROOT / "experiments" / "reproduction" / f"{name}.toml")
+                   for name in ("reproduction", "reproduction_pilot"))
+    assert len(grid) == 42 and len(pilot) == 14 and {r.seed for r in grid} == {2, 3, 4}
+    cells = {(r.script, r.severity, r.flag_set, tuple(r.flags)) for r in grid}
+    assert cells == {(r.script, r.severity, r.flag_set, tuple(r.flags)) for r in pilot} and len(cells) == 14
+    assert {r.seed for r in pilot} == {1} and all(sweep.env_steps(r) == 100_000 for r in grid + pilot)
+
+
 def test_bad_input_exits_2_before_any_work(tmp_path, capsys):
     base = ["--env-ids", "cheetah", "--seeds", "1", "--runs-dir", str(tmp_path / "runs")]
     assert sweep.main(["--scripts", "td3", "not_yet", *base, "--algorithms-dir", str(ROOT / "algorithms")]) == 2
