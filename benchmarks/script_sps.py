@@ -3,8 +3,9 @@
 Each script runs as a user runs it, one at a time, interleaved (base, method, base, method, ... per round) so that
 a change of machine load hits all of them; SPS is that of each run's training loop once it runs steadily
 (training_sps: from TensorBoard wall times, start-up, the first updates, where --compile compiles, and the final
-evaluation left out; a short four-rooms run spends a large part of its wall time starting up). Each round gives a ratio method / base of two
-runs side by side; printed: the median over rounds, its min and max, and every round's ratio.
+evaluation left out; a short four-rooms run spends a large part of its wall time starting up). Each round gives
+a ratio method / base of two runs side by side; printed: the median over rounds, its min and max, and every
+round's ratio.
 
 Families (the config every run of a family shares):
   bodies     cheetah, hidden 256, batch 256, learning from step 1000, one evaluation episode at the end
@@ -41,19 +42,30 @@ def family_flags(family, steps, cuda):
                      "--eval-frequency", str(steps), "--eval-steps", "1"]
 
 
+def scalar_points(run_dir, tag):
+    """A run's TensorBoard points of `tag` (step, value, wall_time), in step order."""
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    events = EventAccumulator(str(run_dir), size_guidance={"scalars": 0})
+    events.Reload()
+    return sorted(events.Scalars(tag), key=lambda event: event.step)
+
+
+def sps_between(points):
+    """Env steps per second from the first to the last of `points`, by their wall times."""
+    first, last = points[0], points[-1]
+    return (last.step - first.step) / (last.wall_time - first.wall_time)
+
+
 def training_sps(run_dir, after):
     """Env steps per second of a finished run's training loop, from the TensorBoard wall times of its drift/value
     points (logged every 100 env steps and at episode ends): from the first point at or after env step `after`
     to the last. Start-up (imports, env and network building), the first updates (where --compile compiles)
     and the final evaluation (after the last point) are left out, unlike the summary's `sps`."""
-    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
-
-    events = EventAccumulator(str(run_dir), size_guidance={"scalars": 0})
-    events.Reload()
-    points = [e for e in events.Scalars("drift/value") if e.step >= after]
+    points = [e for e in scalar_points(run_dir, "drift/value") if e.step >= after]
     if len(points) < 2 or points[-1].step == points[0].step:
         raise RuntimeError(f"{run_dir}: fewer than two drift/value points after step {after}; run longer")
-    return (points[-1].step - points[0].step) / (points[-1].wall_time - points[0].wall_time)
+    return sps_between(points)
 
 
 def warmup_steps(family):

@@ -38,6 +38,8 @@ import tempfile
 import time
 from pathlib import Path
 
+from script_sps import scalar_points, sps_between
+
 ROOT = Path(__file__).resolve().parent.parent
 CLEANRL_SCRIPT = Path("cleanrl") / "td3_continuous_action.py"
 SHARED = dict(learning_rate=3e-4, tau=0.005, exploration_noise=0.1, policy_noise=0.2, noise_clip=0.5, gamma=0.99)
@@ -105,20 +107,6 @@ def run(command, cwd, threads):
     return time.time() - tic
 
 
-def sps_events(run_dir):
-    """The charts/SPS scalars of a run's TensorBoard events, in step order."""
-    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
-
-    events = EventAccumulator(str(run_dir), size_guidance={"scalars": 0})
-    events.Reload()
-    return sorted(events.Scalars("charts/SPS"), key=lambda event: event.step)
-
-
-def learning_sps(events):
-    first, last = events[0], events[-1]
-    return (last.step - first.step) / (last.wall_time - first.wall_time)
-
-
 def ours_sps(flags, workdir, threads):
     """Run algorithms/td3.py once; (learning SPS, its summary's SPS, process wall seconds)."""
     import json
@@ -126,7 +114,7 @@ def ours_sps(flags, workdir, threads):
     with tempfile.TemporaryDirectory(dir=workdir) as runs:
         wall = run([sys.executable, str(ROOT / "algorithms" / "td3.py"), *flags, "--runs-dir", runs], ROOT, threads)
         (summary,) = Path(runs).glob("*/summary.json")
-        return learning_sps(sps_events(summary.parent)), json.loads(summary.read_text())["sps"], wall
+        return sps_between(scalar_points(summary.parent, "charts/SPS")), json.loads(summary.read_text())["sps"], wall
 
 
 def cleanrl_sps(cli, flags, workdir):
@@ -136,8 +124,8 @@ def cleanrl_sps(cli, flags, workdir):
                     cli.env_id, cli.drift, "1"]
         wall = run(launcher + flags, cwd, cli.threads)
         (run_dir,) = Path(cwd, "runs").glob("*")
-        events = sps_events(run_dir)
-        return learning_sps(events), events[-1].value, wall
+        events = scalar_points(run_dir, "charts/SPS")
+        return sps_between(events), events[-1].value, wall
 
 
 def has_compile():
