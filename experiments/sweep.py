@@ -222,8 +222,9 @@ def launch(run, cell_dir, algorithms_dir, threads=None):
     log.write(f"# {time.strftime('%Y-%m-%d %H:%M:%S')} {what}: {shlex.join(cmd)}\n")
     log.flush()
     print(f"sweep: {what} {run.name}", file=sys.stderr, flush=True)
+    # its own process group: a Ctrl-C reaches the sweep alone, which passes it on once (a second one kills a run)
     return subprocess.Popen(cmd, cwd=ROOT, env=env, stdout=log, stderr=subprocess.STDOUT,
-                            preexec_fn=ignore_usr2), log
+                            preexec_fn=ignore_usr2, process_group=0), log
 
 
 def ignore_usr2():
@@ -271,6 +272,8 @@ def run_local(runs, runs_dir, algorithms_dir, workers, threads, interval=10.0):
     progress = Progress(len(todo), sum(env_steps(r) for r in todo), len(runs) - len(todo))
     queue, running, stopping = list(todo), {}, False
     last_line = 0.0
+    signal.signal(signal.SIGINT, signal.default_int_handler)  # even where started with SIGINT ignored (nohup, &)
+    signal.signal(signal.SIGTERM, signal.default_int_handler)  # kill: the same clean stop as a Ctrl-C
     try:
         while queue or running:
             while queue and len(running) < workers and not stopping:
@@ -290,9 +293,12 @@ def run_local(runs, runs_dir, algorithms_dir, workers, threads, interval=10.0):
                 progress.show(len(running))
                 last_line = time.time()
             time.sleep(0.2)
-    except KeyboardInterrupt:  # the runs got the same Ctrl-C (one process group): they checkpoint and exit
+    except KeyboardInterrupt:  # passed on to the runs: they checkpoint at the end of their episode and exit
         print("sweep: stopping; each run writes a checkpoint at the end of its episode (Ctrl-C again to stop now)",
               file=sys.stderr, flush=True)
+        for proc, _ in running.values():
+            if proc.poll() is None:
+                proc.send_signal(signal.SIGINT)
         for proc, log in running.values():
             try:
                 proc.wait()

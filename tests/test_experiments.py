@@ -442,15 +442,24 @@ def test_a_preempted_job_stops_its_run_for_a_checkpoint_and_the_requeued_job_res
         del os.environ["FAKE_LOG"], os.environ["FAKE_SLEEP"]
 
 
+def ignore_sigint():
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # what `sweep.py ... &` from a script (or nohup) starts with
+
+
 @pytest.mark.slow
-def test_ctrl_c_stops_the_sweep_and_its_runs_with_checkpoints_and_a_rerun_resumes_them(fake, tmp_path):
+@pytest.mark.parametrize("how", ["ctrl-c", "sigterm", "sigint-while-ignored"])
+def test_ctrl_c_stops_the_sweep_and_its_runs_with_checkpoints_and_a_rerun_resumes_them(fake, tmp_path, how):
     algos, env, log = fake
     runs_dir = tmp_path / "runs"
     proc = subprocess.Popen(sweep_cmd(algos, runs_dir, "--workers", "2"), cwd=ROOT, env={**env, "FAKE_SLEEP": "300"},
-                            stderr=subprocess.PIPE, text=True, start_new_session=True)
+                            stderr=subprocess.PIPE, text=True, start_new_session=True,
+                            preexec_fn=ignore_sigint if how == "sigint-while-ignored" else None)
     while len(list(runs_dir.glob("*/*/checkpoint.pt"))) < 2:
         time.sleep(0.05)
-    os.killpg(proc.pid, signal.SIGINT)  # a terminal's Ctrl-C: the sweep and its runs
+    if how == "ctrl-c":
+        os.killpg(proc.pid, signal.SIGINT)  # a terminal's Ctrl-C: the sweep's whole process group
+    else:
+        proc.send_signal(signal.SIGTERM if how == "sigterm" else signal.SIGINT)  # the sweep's process alone
     assert proc.wait(30) == 130
     assert "interrupted; run the same command again to resume" in proc.stderr.read()
     cells = sweep.expand(dict(scripts=["fake_a", "fake_b"], env_ids=["cheetah"], seeds=[1, 2],
