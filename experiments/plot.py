@@ -14,6 +14,12 @@ script, with its flag-set name when that is not the grid's default. For each exp
     samples_{exp}.png     where PPO ran: env samples used in training per method (summary global_step)
 and per env id throughput_{env}.png (SPS per method); results.md holds one table per experiment, figures.json the
 numbers behind every figure.
+
+    python experiments/plot.py runs/paper --export runs.json   # the finished runs' numbers in one file
+    python experiments/plot.py runs.json --out figures/paper      # the same figures from that file
+
+An export holds each run's cell, summary (machine paths left out) and attention series, and nothing else: a few
+kB a run, so a sweep's results travel (and can be committed) without its run folders and checkpoints.
 """
 import argparse
 import json
@@ -54,8 +60,15 @@ def fmt_ci(values, digits=1):
 
 
 # Runs ------------------------------------------------------------------------------------------------------------
+CELL_FIELDS = ("name", "script", "flag_set", "method", "env_id", "drift", "severity", "seed")
+MACHINE_ARGS = ("runs_dir", "resume")  # summary args that hold this machine's paths
+
+
 def load_runs(runs_dir):
-    """Every run folder under runs_dir (its stale/ copies left out): dicts with the cell's fields and summary."""
+    """Every run folder under runs_dir (its stale/ copies left out): dicts with the cell's fields and summary.
+    runs_dir may also be a file written by --export: its runs, with their attention series and no folder."""
+    if Path(runs_dir).is_file():
+        return [dict(record, dir=None) for record in json.loads(Path(runs_dir).read_text())["runs"]]
     runs = []
     for path in sorted(Path(runs_dir).rglob("summary.json")):
         run_dir = path.parent
@@ -67,11 +80,25 @@ def load_runs(runs_dir):
         manifest = json.loads(manifest_path.read_text()) if manifest_path.exists() else {}
         script = manifest.get("script", args.get("exp_name", run_dir.name.split("__")[1]))
         flag_set = manifest.get("flag_set", "default")
-        runs.append(dict(dir=run_dir, summary=summary, args=args, script=script, flag_set=flag_set,
-                         method=script if flag_set in DEFAULT_SETS else f"{script} [{flag_set}]",
+        runs.append(dict(dir=run_dir, name=run_dir.parent.name, summary=summary, args=args, script=script,
+                         flag_set=flag_set, method=script if flag_set in DEFAULT_SETS else f"{script} [{flag_set}]",
                          env_id=args.get("env_id", "?"), drift=args.get("drift", "?"),
                          severity=args.get("severity", "?"), seed=args.get("seed")))
     return runs
+
+
+def export(runs, path):
+    """Write the finished runs (cell fields, summary without machine paths, attention series) into one JSON file."""
+    records = []
+    for run in runs:
+        if run["summary"].get("status") != "ok":
+            continue
+        args = {k: v for k, v in run["args"].items() if k not in MACHINE_ARGS}
+        series = run.get("attention") if run["dir"] is None else attention_series(run)
+        summary = {k: v for k, v in run["summary"].items() if k != "args"}
+        records.append({**{k: run[k] for k in CELL_FIELDS}, "summary": summary, "args": args, "attention": series})
+    Path(path).write_text(json.dumps(dict(runs=sorted(records, key=lambda r: r["name"])), indent=0))
+    return len(records)
 
 
 def experiments(runs):
@@ -138,8 +165,8 @@ def consolidation_k(run):
 
 def param_count(run):
     """The number of parameters in the run's saved model ({exp_name}.pt, --save-model), or None."""
-    path = run["dir"] / f"{run['args'].get('exp_name')}.pt"
-    if not path.exists():
+    path = run["dir"] and run["dir"] / f"{run['args'].get('exp_name')}.pt"
+    if path is None or not path.exists():
         return None
     import torch
 
@@ -155,19 +182,26 @@ def param_count(run):
     return count(torch.load(path, map_location="cpu", weights_only=True))
 
 
-def attention(methods):
-    """{method: {u_k: dict(x, mean, low, high, seeds)}} of the TensorBoard tags attention/u{k}."""
+def attention_series(run):
+    """{u_k: [[step, value], ...]} of a run's TensorBoard tags attention/u{k} (an exported run: its copy)."""
+    if run["dir"] is None:
+        return run.get("attention") or {}
     from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
+    events = EventAccumulator(str(run["dir"]), size_guidance={"scalars": 0})
+    events.Reload()
+    return {tag.split("/", 1)[1]: [[e.step, e.value] for e in events.Scalars(tag)]
+            for tag in events.Tags()["scalars"] if tag.startswith("attention/u")}
+
+
+def attention(methods):
+    """{method: {u_k: dict(x, mean, low, high, seeds)}} of the TensorBoard tags attention/u{k}."""
     out = {}
     for method, runs in methods.items():
         series = defaultdict(list)
         for run in runs:
-            events = EventAccumulator(str(run["dir"]), size_guidance={"scalars": 0})
-            events.Reload()
-            for tag in events.Tags()["scalars"]:
-                if tag.startswith("attention/u"):
-                    series[tag.split("/", 1)[1]].append(dict((e.step, e.value) for e in events.Scalars(tag)))
+            for var, points in attention_series(run).items():
+                series[var].append(dict(map(tuple, points)))
         if not series:
             continue
         out[method] = {}
@@ -349,7 +383,7 @@ def tables(exps, runs):
     unfinished = [r for r in runs if r["summary"].get("status") != "ok"]
     if unfinished:
         lines += [f"Left out, not finished: {len(unfinished)} runs ("
-                  + ", ".join(sorted(f"{r['dir'].name}: {r['summary'].get('status')}" for r in unfinished)) + ").",
+                  + ", ".join(sorted(f"{r['name']}: {r['summary'].get('status')}" for r in unfinished)) + ").",
                   ""]
     for key, methods in exps.items():
         lines += [f"## {title(key)}", "", "| method | seeds | final return | AUC | steps to a good policy | SPS |",
@@ -367,18 +401,29 @@ def tables(exps, runs):
 
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    p.add_argument("runs_dir", help="a runs folder (a sweep's --runs-dir, or any folder of run folders)")
+    p.add_argument("runs_dir", help="a runs folder (a sweep's --runs-dir, or any folder of run folders), or a file "
+                   "written by --export")
     p.add_argument("--out", help="where the PNGs and results.md go (default: RUNS_DIR/figures)")
+    p.add_argument("--export", metavar="FILE", help="write the finished runs' numbers into FILE (JSON) instead of "
+                   "the figures")
     args = p.parse_args(argv)
     runs_dir = Path(args.runs_dir)
-    if not runs_dir.is_dir():
-        print(f"error: no such folder: {runs_dir}", file=sys.stderr)
+    if not runs_dir.exists():
+        print(f"error: no such folder or file: {runs_dir}", file=sys.stderr)
         return 2
-    runs = load_runs(runs_dir)
+    try:
+        runs = load_runs(runs_dir)
+    except (ValueError, KeyError, TypeError) as e:
+        print(f"error: {runs_dir} is not a file written by --export ({e!r})", file=sys.stderr)
+        return 2
     if not any(r["summary"].get("status") == "ok" for r in runs):
         print(f"error: no finished run (summary.json with status ok) under {runs_dir}", file=sys.stderr)
         return 2
-    out = Path(args.out) if args.out else runs_dir / "figures"
+    if args.export:
+        n = export(runs, args.export)
+        print(f"{n} finished runs in {args.export}", file=sys.stderr)
+        return 0
+    out = Path(args.out) if args.out else (runs_dir.parent if runs_dir.is_file() else runs_dir) / "figures"
     figures = make_figures(runs, out)
     print(f"{len(figures)} figures and results.md in {out}", file=sys.stderr)
     return 0

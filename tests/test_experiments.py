@@ -253,8 +253,8 @@ def fake_cell(runs_dir, script, env_id, seed, returns, flag_set="default", statu
     return d
 
 
-def test_plot_writes_every_figure_with_the_right_curves_and_seeds(tmp_path, monkeypatch):
-    runs_dir = tmp_path / "runs"
+def fake_runs(runs_dir):
+    """Two seeds of six methods on two envs, one failed run and a stale folder (left out)."""
     for seed, r in ((1, [0.0, 1.0, 2.0]), (2, [0.0, 3.0, 4.0])):
         fake_cell(runs_dir, "td3", "cheetah", seed, r)
         d = fake_cell(runs_dir, "sf_sc", "cheetah", seed, [0.0, 2.0, 6.0], args={"num_consolidation_variables": 9})
@@ -267,6 +267,11 @@ def test_plot_writes_every_figure_with_the_right_curves_and_seeds(tmp_path, monk
                   extra={"steps_to_threshold_length": [50, None if seed == 1 else 30]})
     fake_cell(runs_dir, "td3", "cheetah", 3, [9.0, 9.0, 9.0], status="failed")  # left out: not finished
     (runs_dir / "td3__cheetah__periodic__severe__default__s1" / "stale" / "x__y__1__1").mkdir(parents=True)
+
+
+def test_plot_writes_every_figure_with_the_right_curves_and_seeds(tmp_path, monkeypatch):
+    runs_dir = tmp_path / "runs"
+    fake_runs(runs_dir)
     # the saved-model count is checked on real runs (the slow sweep test); here sf has 15 parameters
     monkeypatch.setattr(plot, "param_count", lambda r: 15 if r["script"] == "sf" else None)
 
@@ -303,6 +308,26 @@ def test_plot_writes_every_figure_with_the_right_curves_and_seeds(tmp_path, monk
     assert "| dqn_sf | 2 | 1.0 [1.0, 1.0] | 50.0 [50.0, 50.0] | 115 [80, 150] |" in table
     assert "Left out, not finished: 1 runs" in table and "## fourrooms, drift periodic, severe" in table
     assert json.loads((tmp_path / "out" / "figures.json").read_text())[f"auc_{exp}.png"]["td3"]["mean"] == 350.0
+
+
+def test_an_export_holds_no_paths_and_gives_the_same_figures_as_the_run_folders(tmp_path, monkeypatch):
+    runs_dir = tmp_path / "runs"
+    fake_runs(runs_dir)
+    for summary in runs_dir.glob("*/*/summary.json"):  # as the scripts write them: this machine's paths
+        data = json.loads(summary.read_text())
+        data["args"].update(runs_dir=str(summary.parent.parent), resume=str(summary.parent))
+        summary.write_text(json.dumps(data))
+    monkeypatch.setattr(plot, "param_count", lambda r: None)  # saved models do not travel in an export
+    assert plot.main([str(runs_dir), "--export", str(tmp_path / "runs.json")]) == 0
+    text = (tmp_path / "runs.json").read_text()
+    assert str(tmp_path) not in text and len(json.loads(text)["runs"]) == 12  # the failed run left out
+    from_folders = plot.make_figures(plot.load_runs(runs_dir), tmp_path / "a")
+    from_export = plot.make_figures(plot.load_runs(tmp_path / "runs.json"), tmp_path / "b")
+    assert json.dumps(from_export) == json.dumps(from_folders)
+    assert "attention_cheetah__periodic__severe.png" in from_export
+    assert plot.main([str(tmp_path / "runs.json"), "--out", str(tmp_path / "c")]) == 0
+    (tmp_path / "bad.json").write_text("[1, 2]")
+    assert plot.main([str(tmp_path / "bad.json")]) == 2
 
 
 # Subprocess sweeps -----------------------------------------------------------------------------------------------
