@@ -20,6 +20,9 @@ sys.path.insert(0, str(ROOT / "experiments"))
 import plot  # noqa: E402
 import sweep  # noqa: E402
 
+sys.path.insert(0, str(ROOT / "experiments" / "reproduction"))
+import claims  # noqa: E402
+
 PAPER = ROOT / "experiments" / "paper"
 
 
@@ -158,6 +161,53 @@ def test_reproduction_pilot_is_the_grid_at_another_seed():
     cells = {(r.script, r.severity, r.flag_set, tuple(r.flags)) for r in grid}
     assert cells == {(r.script, r.severity, r.flag_set, tuple(r.flags)) for r in pilot} and len(cells) == 14
     assert {r.seed for r in pilot} == {1} and all(sweep.env_steps(r) == 100_000 for r in grid + pilot)
+
+
+def test_every_claim_names_cells_of_the_reproduction_grid():
+    grid = {(r.script, r.severity, r.flag_set)
+            for r in sweep.load_grid(ROOT / "experiments" / "reproduction" / "reproduction.toml")}
+    named = {c for _, _, comparisons in claims.CLAIMS for a, _, b in comparisons for c in (a, b)}
+    assert named | {claims.ATTENTION_CLAIM[2]} <= grid
+
+
+def test_claims_t_interval_and_verdicts_by_hand():
+    mean, low, high = claims.t_ci([1.0, 2.0, 3.0])  # s = 1, t(0.975, 2) = 4.3027: half-width 4.3027 / sqrt(3)
+    assert mean == 2.0 and np.isclose(high - mean, 2.4841, atol=1e-4) and np.isclose(mean - low, 2.4841, atol=1e-4)
+    assert claims.t_ci([5.0]) == (5.0, 5.0, 5.0)
+    assert claims.compare((5, 4, 6), ">", (2, 1, 3)) == "held"
+    assert claims.compare((2, 1, 3), ">", (5, 4, 6)) == "not held"
+    assert claims.compare((3, 2, 4.5), ">", (4, 3, 5)) == "inconclusive"
+    assert claims.combine(["held", "held"]) == "held" and claims.combine(["held", "inconclusive"]) == "inconclusive"
+    assert claims.combine(["held", "not held", "inconclusive"]) == "not held"
+    assert claims.combine(["held", "pending"]) == "pending"
+
+
+def claim_run(script, severity, flag_set, seed, returns, attention=None):
+    return dict(dir=None, name=f"{script}_{flag_set}_{seed}", script=script, severity=severity, flag_set=flag_set,
+                seed=seed, summary=dict(status="ok", eval_returns=returns, auc=1e6 * sum(returns)),
+                attention=attention)
+
+
+def test_claims_on_hand_made_runs():
+    runs = []
+    for seed, noise in ((2, -1.0), (3, 0.0), (4, 1.0)):
+        for script, base in (("td3_ewc", 50), ("td3_sc", 60), ("td3_cbp", 20), ("td3_plast", 10), ("td3", 62)):
+            runs.append(claim_run(script, "severe", "cpu", seed, [0.0, 2 * (base + noise)]))  # mean: base + noise
+        att = {f"u{k}": [[100, 0.2 if k <= 5 else 0.05 + 0.01 * noise], [200, 0.2]] for k in range(2, 10)}
+        runs.append(claim_run("sf_sc_xattn", "severe", "cpu", seed, [0.0, 1.0], att))
+    runs.append(claim_run("td3", "severe", "cpu", 1, [0.0, 1e6]))  # the pilot's seed: left out
+    runs.append(claim_run("sf_sc", "severe", "cpu", 2, [0.0, 1.0]))  # one seed: pending
+    rows, by_cell = claims.claims(runs, {2, 3, 4})
+    verdicts = {claim: verdict for claim, _, _, verdict in rows}
+    assert verdicts == {"a": "held", "b": "pending", "c": "pending", "d": "pending", "e": "held"}
+    (_, _, lines, _), = [r for r in rows if r[0] == "b"]
+    assert lines[0].startswith("TD3+SC (severe) 60.0 [57.5, 62.5] (n = 3) > TD3+EWC (severe) 50.0 [47.5, 52.5]")
+    assert lines[0].endswith(": held") and "1 and 0 seeds so far" in lines[1]
+    (_, _, lines, _), = [r for r in rows if r[0] == "c"]
+    assert lines[1].endswith(": inconclusive")  # TD3+SC 60 against TD3 62: the intervals overlap
+    assert len(by_cell[("td3", "severe", "cpu")]) == 3
+    table = claims.markdown(rows, by_cell)
+    assert "| (a) |" in table and "**held**" in table and "| TD3 (severe) | 2, 3, 4 | 62.0 [59.5, 64.5] (n = 3) |" in table
 
 
 def test_bad_input_exits_2_before_any_work(tmp_path, capsys):

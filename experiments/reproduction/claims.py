@@ -1,0 +1,179 @@
+"""The claims table of the reduced-scale reproduction (docs/reproduction.md), from a runs folder or an export.
+
+    python experiments/reproduction/claims.py experiments/reproduction/runs --seeds 2 3 4
+    python experiments/reproduction/claims.py docs/reproduction/runs.json --seeds 2 3 4 --out claims.md
+
+The measure of a run is its evaluation return averaged over the run's evaluations (the paper's "average return";
+the AUC over equally spaced evaluations orders runs the same way); a cell's value is the mean over its seeds with
+a 95 % Student-t interval, mean +- t(0.975, n - 1) s / sqrt(n). A comparison "A > B" is held when A's interval lies
+above B's, not held when it lies below, and inconclusive when they overlap; "A >= B" (as good or better) is not
+held only when A's interval lies below B's, and held only when above. A claim is held when every comparison is
+held, not held when any is not, inconclusive otherwise. Claim (e) compares, per seed, the attention on the four
+fastest recalled variables (u_2..u_5) with that on the four slowest (u_6..u_9), over the whole run.
+"""
+import argparse
+import sys
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+import plot  # noqa: E402
+
+SEVERE, MILD = "severe", "mild"
+# (claim, the paper's statement, [(A, op, B)]); a cell is (script, severity, flag set)
+CLAIMS = [
+    ("a", "stability beats plasticity under gradual drift: TD3+EWC and TD3+SC above TD3+CBP and TD3+P-last "
+          "(Sec. 5.1, Fig. 1)",
+     [(("td3_ewc", SEVERE, "cpu"), ">", ("td3_cbp", SEVERE, "cpu")),
+      (("td3_ewc", SEVERE, "cpu"), ">", ("td3_plast", SEVERE, "cpu")),
+      (("td3_sc", SEVERE, "cpu"), ">", ("td3_cbp", SEVERE, "cpu")),
+      (("td3_sc", SEVERE, "cpu"), ">", ("td3_plast", SEVERE, "cpu"))]),
+    ("b", "SC beats EWC: TD3+SC > TD3+EWC, SF+SC > SF+EWC (Sec. 5.1-5.2, Figs. 1, 4)",
+     [(("td3_sc", SEVERE, "cpu"), ">", ("td3_ewc", SEVERE, "cpu")),
+      (("sf_sc", SEVERE, "cpu"), ">", ("sf_ewc", SEVERE, "cpu"))]),
+    ("c", "consolidating SFs beats consolidating Q-values under severe drift, SF+SC > TD3+SC > TD3; under mild "
+          "drift SC on Q-values is as good or better (Sec. 5.2, Figs. 4-5, Appendix)",
+     [(("sf_sc", SEVERE, "cpu"), ">", ("td3_sc", SEVERE, "cpu")),
+      (("td3_sc", SEVERE, "cpu"), ">", ("td3", SEVERE, "cpu")),
+      (("td3_sc", MILD, "cpu"), ">=", ("sf_sc", MILD, "cpu"))]),
+    ("d", "more consolidation variables help: K = 6 and 9 above K = 3 (Sec. 5.3)",
+     [(("sf_sc", SEVERE, "cpu_k6"), ">", ("sf_sc", SEVERE, "cpu_k3")),
+      (("sf_sc", SEVERE, "cpu"), ">", ("sf_sc", SEVERE, "cpu_k3"))]),
+]
+ATTENTION_CLAIM = ("e", "cross-attention attends more to the faster variables (Sec. 5.3, Fig. 7, Appendix O)",
+                   ("sf_sc_xattn", SEVERE, "cpu"))
+FAST, SLOW = ("u2", "u3", "u4", "u5"), ("u6", "u7", "u8", "u9")
+NAMES = {"td3": "TD3", "td3_ewc": "TD3+EWC", "td3_cbp": "TD3+CBP", "td3_plast": "TD3+P-last", "td3_sc": "TD3+SC",
+         "sf": "SF", "sf_ewc": "SF+EWC", "sf_sc": "SF+SC", "sf_sc_xattn": "SF+SC+xattn"}
+K = {"cpu_k3": 3, "cpu_k6": 6, "cpu": 9}
+
+
+def t_ci(values, confidence=0.95):
+    """(mean, low, high): the mean and its Student-t interval; one value: no interval (low = high = the value)."""
+    x = np.asarray(values, dtype=float)
+    if len(x) < 2:
+        return float(x.mean()), float(x.mean()), float(x.mean())
+    from scipy.stats import t
+
+    half = t.ppf(0.5 + confidence / 2, len(x) - 1) * x.std(ddof=1) / np.sqrt(len(x))
+    return float(x.mean()), float(x.mean() - half), float(x.mean() + half)
+
+
+def compare(a, op, b):
+    """The verdict of "a op b" for two (mean, low, high) intervals: "held", "not held" or "inconclusive"."""
+    if a[1] > b[2]:
+        return "held"
+    if a[2] < b[1]:
+        return "not held"
+    return "inconclusive"
+
+
+def combine(verdicts):
+    """A claim's verdict from its comparisons'; "pending" while any cell has fewer than 2 seeds."""
+    if "pending" in verdicts:
+        return "pending"
+    if "not held" in verdicts:
+        return "not held"
+    return "held" if all(v == "held" for v in verdicts) else "inconclusive"
+
+
+def run_measure(run):
+    return float(np.mean(run["summary"]["eval_returns"]))
+
+
+def fast_minus_slow(run):
+    """Mean over the run's logged updates of attention on u_2..u_5 minus attention on u_6..u_9 (None: no data)."""
+    series = plot.attention_series(run)
+    if not all(k in series for k in FAST + SLOW):
+        return None
+    share = {k: np.mean([v for _, v in series[k]]) for k in FAST + SLOW}
+    return float(sum(share[k] for k in FAST) - sum(share[k] for k in SLOW))
+
+
+def cells(runs, seeds):
+    """{(script, severity, flag set): [finished runs at these seeds]}."""
+    out = {}
+    for run in runs:
+        if run["summary"].get("status") == "ok" and (not seeds or run["seed"] in seeds):
+            out.setdefault((run["script"], run["severity"], run["flag_set"]), []).append(run)
+    return out
+
+
+def label(cell):
+    script, severity, flag_set = cell
+    k = f", K = {K[flag_set]}" if script.startswith("sf_sc") and flag_set in K and script != "sf_sc_xattn" else ""
+    return f"{NAMES.get(script, script)} ({severity}{k})"
+
+
+def fmt(interval, n):
+    mean, low, high = interval
+    return f"{mean:.1f} [{low:.1f}, {high:.1f}] (n = {n})" if n > 1 else f"{mean:.1f} (n = {n})"
+
+
+def claims(runs, seeds):
+    """[(claim, statement, [comparison lines], verdict)] and the per-cell table rows."""
+    by_cell = cells(runs, seeds)
+    rows = []
+    for claim, statement, comparisons in CLAIMS:
+        lines, verdicts = [], []
+        for a, op, b in comparisons:
+            ra, rb = by_cell.get(a, []), by_cell.get(b, [])
+            if len(ra) < 2 or len(rb) < 2:
+                verdicts.append("pending")
+                lines.append(f"{label(a)} {op} {label(b)}: {len(ra)} and {len(rb)} seeds so far")
+                continue
+            ia, ib = t_ci(list(map(run_measure, ra))), t_ci(list(map(run_measure, rb)))
+            verdict = compare(ia, op, ib)
+            if op == ">=" and verdict == "inconclusive":
+                verdict = "inconclusive (overlap: consistent with as good)"
+            verdicts.append(verdict.split(" (")[0])
+            lines.append(f"{label(a)} {fmt(ia, len(ra))} {op} {label(b)} {fmt(ib, len(rb))}: {verdict}")
+        rows.append((claim, statement, lines, combine(verdicts)))
+    claim, statement, cell = ATTENTION_CLAIM
+    diffs = [d for d in map(fast_minus_slow, by_cell.get(cell, [])) if d is not None]
+    if len(diffs) < 2:
+        rows.append((claim, statement, [f"{label(cell)}: {len(diffs)} seeds with attention so far"], "pending"))
+    else:
+        interval = t_ci(diffs)
+        verdict = compare(interval, ">", (0.0, 0.0, 0.0))
+        rows.append((claim, statement, [f"attention on u2..u5 minus on u6..u9 (uniform: 0): "
+                                        f"{fmt(interval, len(diffs))}: {verdict}"], verdict))
+    return rows, by_cell
+
+
+def markdown(rows, by_cell):
+    lines = ["| claim | the paper | measured here: mean evaluation return over the run, 95 % t interval | verdict |",
+             "| --- | --- | --- | --- |"]
+    for claim, statement, measured, verdict in rows:
+        lines.append(f"| ({claim}) | {statement} | {'<br>'.join(measured)} | **{verdict}** |")
+    lines += ["", "| cell | seeds | mean evaluation return | last evaluation | AUC / 1e6 |", "| --- | --- | --- | --- | --- |"]
+    for cell, rs in sorted(by_cell.items(), key=lambda kv: (kv[0][1] != SEVERE, label(kv[0]))):
+        n = len(rs)
+        last = t_ci([r["summary"]["eval_returns"][-1] for r in rs])
+        auc = t_ci([r["summary"]["auc"] / 1e6 for r in rs])
+        lines.append(f"| {label(cell)} | {', '.join(str(r['seed']) for r in sorted(rs, key=lambda r: r['seed']))} | "
+                     f"{fmt(t_ci(list(map(run_measure, rs))), n)} | {fmt(last, n)} | {fmt(auc, n)} |")
+    return "\n".join(lines) + "\n"
+
+
+def main(argv=None):
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("runs", help="a runs folder (the sweep's --runs-dir) or a file written by plot.py --export")
+    p.add_argument("--seeds", nargs="+", type=int, help="the seeds that count (default: all)")
+    p.add_argument("--out", help="write the tables into this markdown file (default: print them)")
+    args = p.parse_args(argv)
+    if not Path(args.runs).exists():
+        print(f"error: no such folder or file: {args.runs}", file=sys.stderr)
+        return 2
+    rows, by_cell = claims(plot.load_runs(args.runs), set(args.seeds or ()))
+    text = markdown(rows, by_cell)
+    if args.out:
+        Path(args.out).write_text(text)
+    else:
+        print(text)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
