@@ -17,6 +17,7 @@ numbers behind every figure.
 
     python experiments/plot.py runs/paper --export runs.json   # the finished runs' numbers in one file
     python experiments/plot.py runs.json --out figures/paper      # the same figures from that file
+    python experiments/plot.py runs.json --seeds 2 3 4 --out figs  # only some seeds (a pilot's left out)
 
 An export holds each run's cell, summary (machine paths left out) and attention series, and nothing else: a few
 kB a run, so a sweep's results travel (and can be committed) without its run folders and checkpoints.
@@ -404,6 +405,7 @@ def main(argv=None):
     p.add_argument("runs_dir", help="a runs folder (a sweep's --runs-dir, or any folder of run folders), or a file "
                    "written by --export")
     p.add_argument("--out", help="where the PNGs and results.md go (default: RUNS_DIR/figures)")
+    p.add_argument("--seeds", nargs="+", type=int, help="only these seeds (default: all)")
     p.add_argument("--export", metavar="FILE", help="write the finished runs' numbers into FILE (JSON) instead of "
                    "the figures")
     args = p.parse_args(argv)
@@ -416,6 +418,7 @@ def main(argv=None):
     except (ValueError, KeyError, TypeError) as e:
         print(f"error: {runs_dir} is not a file written by --export ({e!r})", file=sys.stderr)
         return 2
+    runs = [r for r in runs if not args.seeds or r["seed"] in args.seeds]
     if not any(r["summary"].get("status") == "ok" for r in runs):
         print(f"error: no finished run (summary.json with status ok) under {runs_dir}", file=sys.stderr)
         return 2

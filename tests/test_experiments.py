@@ -375,7 +375,9 @@ def test_an_export_holds_no_paths_and_gives_the_same_figures_as_the_run_folders(
     from_export = plot.make_figures(plot.load_runs(tmp_path / "runs.json"), tmp_path / "b")
     assert json.dumps(from_export) == json.dumps(from_folders)
     assert "attention_cheetah__periodic__severe.png" in from_export
-    assert plot.main([str(tmp_path / "runs.json"), "--out", str(tmp_path / "c")]) == 0
+    assert plot.main([str(tmp_path / "runs.json"), "--out", str(tmp_path / "c"), "--seeds", "2"]) == 0
+    auc = json.loads((tmp_path / "c" / "figures.json").read_text())["auc_cheetah__periodic__severe.png"]
+    assert auc["td3"]["seeds"] == [2] and from_folders["auc_cheetah__periodic__severe.png"]["td3"]["seeds"] == [1, 2]
     (tmp_path / "bad.json").write_text("[1, 2]")
     assert plot.main([str(tmp_path / "bad.json")]) == 2
 
