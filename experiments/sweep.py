@@ -180,6 +180,14 @@ def state(cell_dir):
     return "rerun", latest
 
 
+def steps_left(run, cell_dir):
+    """The env steps a launch of this cell will run: all of them, less those of a checkpointed run to resume (its
+    interrupted summary's global_step, where it wrote one: the step it stopped and checkpointed at)."""
+    what, latest = state(cell_dir)
+    done = (read_summary(latest) or {}).get("global_step", 0) if what == "resume" else 0
+    return max(0, env_steps(run) - int(done or 0))
+
+
 def command(run, cell_dir, algorithms_dir, python=sys.executable):
     """(the command line, what it does): a fresh run, a resume from the cell's checkpoint, or a rerun."""
     what, latest = state(cell_dir)
@@ -269,7 +277,8 @@ class Progress:
 def run_local(runs, runs_dir, algorithms_dir, workers, threads, interval=10.0):
     """A pool of `workers` runs at a time; returns the number of failed runs (130 after a Ctrl-C)."""
     todo = [r for r in runs if state(runs_dir / r.name)[0] != "done"]
-    progress = Progress(len(todo), sum(env_steps(r) for r in todo), len(runs) - len(todo))
+    left = {r: steps_left(r, runs_dir / r.name) for r in todo}  # the ETA's steps: a resumed run runs only its rest
+    progress = Progress(len(todo), sum(left.values()), len(runs) - len(todo))
     queue, running, stopping = list(todo), {}, False
     last_line = 0.0
     signal.signal(signal.SIGINT, signal.default_int_handler)  # even where started with SIGINT ignored (nohup, &)
@@ -285,7 +294,7 @@ def run_local(runs, runs_dir, algorithms_dir, workers, threads, interval=10.0):
                     continue
                 log.close()
                 del running[run]
-                progress.finished(env_steps(run), rc == 0)
+                progress.finished(left[run], rc == 0)
                 if rc != 0:
                     print(f"sweep: {run.name} exited with status {rc}; log in {runs_dir / run.name / 'log.txt'}",
                           file=sys.stderr, flush=True)
@@ -457,7 +466,7 @@ def dry_run(runs, runs_dir, missing, stream=None):
         print(f"{what:6s} {env_steps(run):>11,d}  {run.name}  {shlex.join(run.flags)}{note}", file=stream)
     todo = [r for r in runs if state(runs_dir / r.name)[0] != "done"]
     totals = dict(runs=len(runs), env_steps=sum(env_steps(r) for r in runs), to_run=len(todo),
-                  env_steps_to_run=sum(env_steps(r) for r in todo), missing=sorted(missing), **counts)
+                  env_steps_to_run=sum(steps_left(r, runs_dir / r.name) for r in todo), missing=sorted(missing), **counts)
     print(f"{totals['runs']} runs, {totals['env_steps']:,d} env steps; to run: {totals['to_run']} runs "
           f"({counts['new']} new, {counts['resume']} to resume, {counts['rerun']} to rerun), "
           f"{totals['env_steps_to_run']:,d} env steps; {counts['done']} done", file=stream)

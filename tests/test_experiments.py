@@ -107,6 +107,10 @@ def test_cell_states_on_hand_made_run_folders(tmp_path):
     assert sweep.state(cell) == ("rerun", old)  # failed, no checkpoint
     newer = fake_run_folder(cell, 200, "interrupted", checkpoint=True)
     assert sweep.state(cell) == ("resume", newer)  # the latest by its unix time, not the older
+    total = sweep.env_steps(run)
+    assert sweep.steps_left(run, cell) == total  # an interrupted summary without a step: the whole run
+    (newer / "summary.json").write_text(json.dumps({"status": "interrupted", "global_step": 30}))
+    assert sweep.steps_left(run, cell) == total - 30  # the sweep's ETA counts only the rest of a resumed run
     assert sweep.command(run, cell, "algos", python="py")[0] == ["py", str(Path("algos") / "td3.py"), "--resume",
                                                                  str(newer)]
     (newer / "checkpoint.pt").unlink()
