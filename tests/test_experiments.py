@@ -168,7 +168,10 @@ def test_reproduction_pilot_is_the_grid_at_another_seed():
 
 
 def test_every_claim_names_cells_of_the_reproduction_grid():
-    grid = {(r.script, r.severity, r.flag_set)
+    def k(run):  # the consolidation scripts' --num-consolidation-variables (default 9)
+        return int(sweep.flag_value(run.flags, "num-consolidation-variables", 9)) if "_sc" in run.script else None
+
+    grid = {(r.script, r.severity, k(r))
             for r in sweep.load_grid(ROOT / "experiments" / "reproduction" / "reproduction.toml")}
     named = {c for _, _, comparisons in claims.CLAIMS for a, _, b in comparisons for c in (a, b)}
     assert named | {claims.ATTENTION_CLAIM[2]} <= grid
@@ -186,30 +189,42 @@ def test_claims_t_interval_and_verdicts_by_hand():
     assert claims.combine(["held", "pending"]) == "pending"
 
 
-def claim_run(script, severity, flag_set, seed, returns, attention=None):
-    return dict(dir=None, name=f"{script}_{flag_set}_{seed}", script=script, severity=severity, flag_set=flag_set,
-                seed=seed, summary=dict(status="ok", eval_returns=returns, auc=1e6 * sum(returns)),
-                attention=attention)
+def claim_run(script, severity, seed, returns, attention=None, env_id="cheetah"):
+    args = dict(num_consolidation_variables=9) if "_sc" in script else {}
+    return dict(dir=None, name=f"{script}_{seed}", script=script, severity=severity, flag_set="cpu", seed=seed,
+                env_id=env_id, drift="periodic", args=args, attention=attention,
+                summary=dict(status="ok", eval_returns=returns, auc=1e6 * sum(returns)))
 
 
-def test_claims_on_hand_made_runs():
+def test_claims_on_hand_made_runs(tmp_path):
     runs = []
     for seed, noise in ((2, -1.0), (3, 0.0), (4, 1.0)):
         for script, base in (("td3_ewc", 50), ("td3_sc", 60), ("td3_cbp", 20), ("td3_plast", 10), ("td3", 62)):
-            runs.append(claim_run(script, "severe", "cpu", seed, [0.0, 2 * (base + noise)]))  # mean: base + noise
+            runs.append(claim_run(script, "severe", seed, [0.0, 2 * (base + noise)]))  # mean: base + noise
         att = {f"u{k}": [[100, 0.2 if k <= 5 else 0.05 + 0.01 * noise], [200, 0.2]] for k in range(2, 10)}
-        runs.append(claim_run("sf_sc_xattn", "severe", "cpu", seed, [0.0, 1.0], att))
-    runs.append(claim_run("td3", "severe", "cpu", 1, [0.0, 1e6]))  # the pilot's seed: left out
-    runs.append(claim_run("sf_sc", "severe", "cpu", 2, [0.0, 1.0]))  # one seed: pending
-    rows, by_cell = claims.claims(runs, {2, 3, 4})
+        runs.append(claim_run("sf_sc_xattn", "severe", seed, [0.0, 1.0], att))
+        runs.append(claim_run("td3", "severe", seed, [0.0, 0.0], env_id="walker"))  # another experiment
+    runs.append(claim_run("td3", "severe", 1, [0.0, 1e6]))  # the pilot's seed: left out
+    runs.append(claim_run("sf_sc", "severe", 2, [0.0, 1.0]))  # one seed: pending
+    exps = claims.experiments(runs, {2, 3, 4})
+    assert list(exps) == [("cheetah", "periodic"), ("walker", "periodic")]
+    by_cell = exps[("cheetah", "periodic")]
+    rows = claims.claims(by_cell)
     verdicts = {claim: verdict for claim, _, _, verdict in rows}
     assert verdicts == {"a": "held", "b": "pending", "c": "pending", "d": "pending", "e": "held"}
     (_, _, lines, _), = [r for r in rows if r[0] == "b"]
-    assert lines[0].startswith("TD3+SC (severe) 60.0 [57.5, 62.5] (n = 3) > TD3+EWC (severe) 50.0 [47.5, 52.5]")
+    assert lines[0].startswith("TD3+SC (severe, K = 9) 60.0 [57.5, 62.5] (n = 3) > TD3+EWC (severe) 50.0 [47.5, 52.5]")
     assert lines[0].endswith(": held") and "1 and 0 seeds so far" in lines[1]
     (_, _, lines, _), = [r for r in rows if r[0] == "c"]
     assert lines[1].endswith(": inconclusive")  # TD3+SC 60 against TD3 62: the intervals overlap
-    assert len(by_cell[("td3", "severe", "cpu")]) == 3
+    assert len(by_cell[("td3", "severe", None)]) == 3
+    export = tmp_path / "runs.json"
+    export.write_text(json.dumps(dict(runs=[{k: v for k, v in r.items() if k != "dir"} for r in runs])))
+    assert claims.main([str(export), "--seeds", "2", "3", "4", "--out", str(tmp_path / "claims.md")]) == 0
+    text = (tmp_path / "claims.md").read_text()
+    assert "### cheetah, drift periodic" in text and "### walker, drift periodic" in text and "**held**" in text
+    export.write_text(json.dumps(dict(runs=[claim_run("dqn", "severe", 2, [0.0], env_id="fourrooms")])))
+    assert claims.main([str(export)]) == 2 and claims.main([str(tmp_path / "nothing")]) == 2
     table = claims.markdown(rows, by_cell)
     assert "| (a) |" in table and "**held**" in table and "| TD3 (severe) | 2, 3, 4 | 62.0 [59.5, 64.5] (n = 3) |" in table
 

@@ -2,6 +2,10 @@
 
     python experiments/reproduction/claims.py experiments/reproduction/runs --seeds 2 3 4
     python experiments/reproduction/claims.py docs/reproduction/runs.json --seeds 2 3 4 --out claims.md
+    python experiments/reproduction/claims.py /scratch/$USER/paper       # paper scale: one table per body, drift
+
+A cell is a script at one severity and, for the consolidation scripts, one K (--num-consolidation-variables), in
+one (env id, drift): so the same claims read the reduced grid here and the paper's grids.
 
 The measure of a run is its evaluation return averaged over the run's evaluations (the paper's "average return";
 the AUC over equally spaced evaluations orders runs the same way); a cell's value is the mean over its seeds with
@@ -21,32 +25,31 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 import plot  # noqa: E402
 
 SEVERE, MILD = "severe", "mild"
-# (claim, the paper's statement, [(A, op, B)]); a cell is (script, severity, flag set)
+# (claim, the paper's statement, [(A, op, B)]); a cell is (script, severity, K or None)
 CLAIMS = [
     ("a", "stability beats plasticity under gradual drift: TD3+EWC and TD3+SC above TD3+CBP and TD3+P-last "
           "(Sec. 5.1, Fig. 1)",
-     [(("td3_ewc", SEVERE, "cpu"), ">", ("td3_cbp", SEVERE, "cpu")),
-      (("td3_ewc", SEVERE, "cpu"), ">", ("td3_plast", SEVERE, "cpu")),
-      (("td3_sc", SEVERE, "cpu"), ">", ("td3_cbp", SEVERE, "cpu")),
-      (("td3_sc", SEVERE, "cpu"), ">", ("td3_plast", SEVERE, "cpu"))]),
+     [(("td3_ewc", SEVERE, None), ">", ("td3_cbp", SEVERE, None)),
+      (("td3_ewc", SEVERE, None), ">", ("td3_plast", SEVERE, None)),
+      (("td3_sc", SEVERE, 9), ">", ("td3_cbp", SEVERE, None)),
+      (("td3_sc", SEVERE, 9), ">", ("td3_plast", SEVERE, None))]),
     ("b", "SC beats EWC: TD3+SC > TD3+EWC, SF+SC > SF+EWC (Sec. 5.1-5.2, Figs. 1, 4)",
-     [(("td3_sc", SEVERE, "cpu"), ">", ("td3_ewc", SEVERE, "cpu")),
-      (("sf_sc", SEVERE, "cpu"), ">", ("sf_ewc", SEVERE, "cpu"))]),
+     [(("td3_sc", SEVERE, 9), ">", ("td3_ewc", SEVERE, None)),
+      (("sf_sc", SEVERE, 9), ">", ("sf_ewc", SEVERE, None))]),
     ("c", "consolidating SFs beats consolidating Q-values under severe drift, SF+SC > TD3+SC > TD3; under mild "
           "drift SC on Q-values is as good or better (Sec. 5.2, Figs. 4-5, Appendix)",
-     [(("sf_sc", SEVERE, "cpu"), ">", ("td3_sc", SEVERE, "cpu")),
-      (("td3_sc", SEVERE, "cpu"), ">", ("td3", SEVERE, "cpu")),
-      (("td3_sc", MILD, "cpu"), ">=", ("sf_sc", MILD, "cpu"))]),
+     [(("sf_sc", SEVERE, 9), ">", ("td3_sc", SEVERE, 9)),
+      (("td3_sc", SEVERE, 9), ">", ("td3", SEVERE, None)),
+      (("td3_sc", MILD, 9), ">=", ("sf_sc", MILD, 9))]),
     ("d", "more consolidation variables help: K = 6 and 9 above K = 3 (Sec. 5.3)",
-     [(("sf_sc", SEVERE, "cpu_k6"), ">", ("sf_sc", SEVERE, "cpu_k3")),
-      (("sf_sc", SEVERE, "cpu"), ">", ("sf_sc", SEVERE, "cpu_k3"))]),
+     [(("sf_sc", SEVERE, 6), ">", ("sf_sc", SEVERE, 3)),
+      (("sf_sc", SEVERE, 9), ">", ("sf_sc", SEVERE, 3))]),
 ]
 ATTENTION_CLAIM = ("e", "cross-attention attends more to the faster variables (Sec. 5.3, Fig. 7, Appendix O)",
-                   ("sf_sc_xattn", SEVERE, "cpu"))
+                   ("sf_sc_xattn", SEVERE, 9))
 FAST, SLOW = ("u2", "u3", "u4", "u5"), ("u6", "u7", "u8", "u9")
 NAMES = {"td3": "TD3", "td3_ewc": "TD3+EWC", "td3_cbp": "TD3+CBP", "td3_plast": "TD3+P-last", "td3_sc": "TD3+SC",
          "sf": "SF", "sf_ewc": "SF+EWC", "sf_sc": "SF+SC", "sf_sc_xattn": "SF+SC+xattn"}
-K = {"cpu_k3": 3, "cpu_k6": 6, "cpu": 9}
 
 
 def t_ci(values, confidence=0.95):
@@ -91,19 +94,19 @@ def fast_minus_slow(run):
     return float(sum(share[k] for k in FAST) - sum(share[k] for k in SLOW))
 
 
-def cells(runs, seeds):
-    """{(script, severity, flag set): [finished runs at these seeds]}."""
+def experiments(runs, seeds):
+    """{(env id, drift): {(script, severity, K or None): [finished runs at these seeds]}}."""
     out = {}
     for run in runs:
         if run["summary"].get("status") == "ok" and (not seeds or run["seed"] in seeds):
-            out.setdefault((run["script"], run["severity"], run["flag_set"]), []).append(run)
-    return out
+            cell = (run["script"], run["severity"], run["args"].get("num_consolidation_variables"))
+            out.setdefault((run["env_id"], run["drift"]), {}).setdefault(cell, []).append(run)
+    return dict(sorted(out.items()))
 
 
 def label(cell):
-    script, severity, flag_set = cell
-    k = f", K = {K[flag_set]}" if script.startswith("sf_sc") and flag_set in K and script != "sf_sc_xattn" else ""
-    return f"{NAMES.get(script, script)} ({severity}{k})"
+    script, severity, k = cell
+    return f"{NAMES.get(script, script)} ({severity}{'' if k is None else f', K = {k}'})"
 
 
 def fmt(interval, n):
@@ -111,9 +114,8 @@ def fmt(interval, n):
     return f"{mean:.1f} [{low:.1f}, {high:.1f}] (n = {n})" if n > 1 else f"{mean:.1f} (n = {n})"
 
 
-def claims(runs, seeds):
-    """[(claim, statement, [comparison lines], verdict)] and the per-cell table rows."""
-    by_cell = cells(runs, seeds)
+def claims(by_cell):
+    """[(claim, statement, [comparison lines], verdict)] for one experiment's {cell: runs}."""
     rows = []
     for claim, statement, comparisons in CLAIMS:
         lines, verdicts = [], []
@@ -139,7 +141,7 @@ def claims(runs, seeds):
         verdict = compare(interval, ">", (0.0, 0.0, 0.0))
         rows.append((claim, statement, [f"attention on u2..u5 minus on u6..u9 (uniform: 0): "
                                         f"{fmt(interval, len(diffs))}: {verdict}"], verdict))
-    return rows, by_cell
+    return rows
 
 
 def markdown(rows, by_cell):
@@ -166,8 +168,14 @@ def main(argv=None):
     if not Path(args.runs).exists():
         print(f"error: no such folder or file: {args.runs}", file=sys.stderr)
         return 2
-    rows, by_cell = claims(plot.load_runs(args.runs), set(args.seeds or ()))
-    text = markdown(rows, by_cell)
+    named = {c for _, _, comparisons in CLAIMS for a, _, b in comparisons for c in (a, b)} | {ATTENTION_CLAIM[2]}
+    exps = {key: by_cell for key, by_cell in experiments(plot.load_runs(args.runs), set(args.seeds or ())).items()
+            if named & set(by_cell)}  # e.g. four rooms (the DQN scripts) left out
+    if not exps:
+        print(f"error: no finished run of a claim's cell under {args.runs}", file=sys.stderr)
+        return 2
+    text = "\n".join(f"### {env_id}, drift {drift}\n\n{markdown(claims(by_cell), by_cell)}"
+                     for (env_id, drift), by_cell in exps.items())
     if args.out:
         Path(args.out).write_text(text)
     else:
