@@ -69,7 +69,7 @@ def load_runs(runs_dir):
     """Every run folder under runs_dir (its stale/ copies left out): dicts with the cell's fields and summary.
     runs_dir may also be a file written by --export: its runs, with their attention series and no folder."""
     if Path(runs_dir).is_file():
-        return [dict(record, dir=None) for record in json.loads(Path(runs_dir).read_text())["runs"]]
+        return name_methods([dict(record, dir=None) for record in json.loads(Path(runs_dir).read_text())["runs"]])
     runs = []
     for path in sorted(Path(runs_dir).rglob("summary.json")):
         run_dir = path.parent
@@ -82,9 +82,18 @@ def load_runs(runs_dir):
         script = manifest.get("script", args.get("exp_name", run_dir.name.split("__")[1]))
         flag_set = manifest.get("flag_set", "default")
         runs.append(dict(dir=run_dir, name=run_dir.parent.name, summary=summary, args=args, script=script,
-                         flag_set=flag_set, method=script if flag_set in DEFAULT_SETS else f"{script} [{flag_set}]",
-                         env_id=args.get("env_id", "?"), drift=args.get("drift", "?"),
+                         flag_set=flag_set, env_id=args.get("env_id", "?"), drift=args.get("drift", "?"),
                          severity=args.get("severity", "?"), seed=args.get("seed")))
+    return name_methods(runs)
+
+
+def name_methods(runs):
+    """A run's method: its script, with " [flag set]" unless the set is a default one or the grid's base set (the
+    set most runs share, e.g. a CPU grid's sizes), so only the variants (a K sweep's sets) carry a name."""
+    sets = [r["flag_set"] for r in runs]
+    base = set(DEFAULT_SETS) | ({max(set(sets), key=sets.count)} if sets else set())
+    for run in runs:
+        run["method"] = run["script"] if run["flag_set"] in base else f"{run['script']} [{run['flag_set']}]"
     return runs
 
 
@@ -98,6 +107,7 @@ def export(runs, path):
         series = run.get("attention") if run["dir"] is None else attention_series(run)
         summary = {k: v for k, v in run["summary"].items() if k != "args"}
         records.append({**{k: run[k] for k in CELL_FIELDS}, "summary": summary, "args": args, "attention": series})
+    Path(path).parent.mkdir(parents=True, exist_ok=True)
     Path(path).write_text(json.dumps(dict(runs=sorted(records, key=lambda r: r["name"])), indent=0))
     return len(records)
 
@@ -224,11 +234,11 @@ def plot_curves(ax, data, ylabel):
     for i, (label, d) in enumerate(data.items()):
         color = f"C{i % 10}"
         seeds = len(d["seeds"]) if isinstance(d["seeds"], list) else d["seeds"]
-        ax.plot(d["x"], d["mean"], color=color, label=f"{label} ({seeds})")
+        ax.plot(d["x"], d["mean"], color=color, label=f"{label} ({seeds})", linestyle="-" if i < 10 else "--")
         ax.fill_between(d["x"], d["low"], d["high"], color=color, alpha=0.2, linewidth=0)
     ax.set_xlabel("env steps")
     ax.set_ylabel(ylabel)
-    ax.legend(fontsize=7)
+    ax.legend(fontsize=7, ncol=2 if len(data) > 6 else 1)
 
 
 def plot_bars(ax, data, ylabel):
@@ -263,7 +273,7 @@ def make_figures(runs, out):
     for key, methods in exps.items():
         name = exp_name(key)
         data = curves(methods)
-        fig, ax = plt.subplots(figsize=(6, 4))
+        fig, ax = plt.subplots(figsize=(6, 4) if len(data) <= 6 else (8, 5))
         plot_curves(ax, data, "evaluation return")
         ax.set_title(title(key))
         save(fig, out / f"curves_{name}.png")

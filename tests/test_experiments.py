@@ -379,6 +379,12 @@ def test_plot_writes_every_figure_with_the_right_curves_and_seeds(tmp_path, monk
     assert json.loads((tmp_path / "out" / "figures.json").read_text())[f"auc_{exp}.png"]["td3"]["mean"] == 350.0
 
 
+def test_methods_carry_a_flag_set_name_only_where_they_are_variants():
+    runs = [dict(script=s, flag_set=f) for s, f in (("td3", "cpu"), ("sf_sc", "cpu"), ("sf_sc", "cpu_k3"),
+                                                      ("sf", "cpu"), ("sf_sc", "paper"))]
+    assert [r["method"] for r in plot.name_methods(runs)] == ["td3", "sf_sc", "sf_sc [cpu_k3]", "sf", "sf_sc"]
+
+
 def test_an_export_holds_no_paths_and_gives_the_same_figures_as_the_run_folders(tmp_path, monkeypatch):
     runs_dir = tmp_path / "runs"
     fake_runs(runs_dir)
@@ -387,7 +393,8 @@ def test_an_export_holds_no_paths_and_gives_the_same_figures_as_the_run_folders(
         data["args"].update(runs_dir=str(summary.parent.parent), resume=str(summary.parent))
         summary.write_text(json.dumps(data))
     monkeypatch.setattr(plot, "param_count", lambda r: None)  # saved models do not travel in an export
-    assert plot.main([str(runs_dir), "--export", str(tmp_path / "runs.json")]) == 0
+    assert plot.main([str(runs_dir), "--export", str(tmp_path / "new" / "runs.json")]) == 0  # its folder made
+    (tmp_path / "new" / "runs.json").rename(tmp_path / "runs.json")
     text = (tmp_path / "runs.json").read_text()
     assert str(tmp_path) not in text and len(json.loads(text)["runs"]) == 12  # the failed run left out
     from_folders = plot.make_figures(plot.load_runs(runs_dir), tmp_path / "a")
