@@ -597,10 +597,10 @@ def test_real_tiny_sweep_of_td3_and_its_figures(tmp_path):
     out = tmp_path / "fig"
     assert plot.main([str(runs_dir), "--out", str(out)]) == 0  # in this process: no second start-up
     figures = json.loads((out / "figures.json").read_text())
-    assert figures["curves_cheetah__periodic__severe.png"]["td3 [tiny]"]["seeds"] == [1, 2]
-    assert "| td3 [tiny] | 2 |" in (out / "results.md").read_text()
+    assert figures["curves_cheetah__periodic__severe.png"]["td3"]["seeds"] == [1, 2]
+    assert "| td3 | 2 |" in (out / "results.md").read_text()
     assert (out / "curves_cheetah__periodic__severe.png").exists()
     # the saved live parameters (actor and two critics) at hidden 32 on cheetah (17 observations, 6 actions)
     actor = (17 * 32 + 32) + (32 * 32 + 32) + (32 * 6 + 6)
     critic = (23 * 32 + 32) + (32 * 32 + 32) + (32 + 1)
-    assert figures["capacity_cheetah__periodic__severe.png"]["td3 [tiny]"]["params"] == actor + 2 * critic
+    assert figures["capacity_cheetah__periodic__severe.png"]["td3"]["params"] == actor + 2 * critic
