@@ -104,9 +104,9 @@ def export(runs, path):
         if run["summary"].get("status") != "ok":
             continue
         args = {k: v for k, v in run["args"].items() if k not in MACHINE_ARGS}
-        series = run.get("attention") if run["dir"] is None else attention_series(run)
         summary = {k: v for k, v in run["summary"].items() if k != "args"}
-        records.append({**{k: run[k] for k in CELL_FIELDS}, "summary": summary, "args": args, "attention": series})
+        records.append({**{k: run[k] for k in CELL_FIELDS}, "summary": summary, "args": args,
+                        "attention": attention_series(run)})
     Path(path).parent.mkdir(parents=True, exist_ok=True)
     Path(path).write_text(json.dumps(dict(runs=sorted(records, key=lambda r: r["name"])), indent=0))
     return len(records)
@@ -426,6 +426,8 @@ def main(argv=None):
     try:
         runs = load_runs(runs_dir)
     except (ValueError, KeyError, TypeError) as e:
+        if runs_dir.is_dir():  # a broken summary.json in a folder is not bad input of ours: let it show
+            raise
         print(f"error: {runs_dir} is not a file written by --export ({e!r})", file=sys.stderr)
         return 2
     runs = [r for r in runs if not args.seeds or r["seed"] in args.seeds]

@@ -173,17 +173,16 @@ def test_every_claim_names_cells_of_the_reproduction_grid():
 
     grid = {(r.script, r.severity, k(r))
             for r in sweep.load_grid(ROOT / "experiments" / "reproduction" / "reproduction.toml")}
-    named = {c for _, _, comparisons in claims.CLAIMS for a, _, b in comparisons for c in (a, b)}
-    assert named | {claims.ATTENTION_CLAIM[2]} <= grid
+    assert claims.CELLS <= grid
 
 
 def test_claims_t_interval_and_verdicts_by_hand():
     mean, low, high = claims.t_ci([1.0, 2.0, 3.0])  # s = 1, t(0.975, 2) = 4.3027: half-width 4.3027 / sqrt(3)
     assert mean == 2.0 and np.isclose(high - mean, 2.4841, atol=1e-4) and np.isclose(mean - low, 2.4841, atol=1e-4)
     assert claims.t_ci([5.0]) == (5.0, 5.0, 5.0)
-    assert claims.compare((5, 4, 6), ">", (2, 1, 3)) == "held"
-    assert claims.compare((2, 1, 3), ">", (5, 4, 6)) == "not held"
-    assert claims.compare((3, 2, 4.5), ">", (4, 3, 5)) == "inconclusive"
+    assert claims.compare((5, 4, 6), (2, 1, 3)) == "held"
+    assert claims.compare((2, 1, 3), (5, 4, 6)) == "not held"
+    assert claims.compare((3, 2, 4.5), (4, 3, 5)) == "inconclusive"
     assert claims.combine(["held", "held"]) == "held" and claims.combine(["held", "inconclusive"]) == "inconclusive"
     assert claims.combine(["held", "not held", "inconclusive"]) == "not held"
     assert claims.combine(["held", "pending"]) == "pending"

@@ -47,6 +47,7 @@ CLAIMS = [
 ]
 ATTENTION_CLAIM = ("e", "cross-attention attends more to the faster variables (Sec. 5.3, Fig. 7, Appendix O)",
                    ("sf_sc_xattn", SEVERE, 9))
+CELLS = {c for _, _, comparisons in CLAIMS for a, _, b in comparisons for c in (a, b)} | {ATTENTION_CLAIM[2]}
 FAST, SLOW = ("u2", "u3", "u4", "u5"), ("u6", "u7", "u8", "u9")
 NAMES = {"td3": "TD3", "td3_ewc": "TD3+EWC", "td3_cbp": "TD3+CBP", "td3_plast": "TD3+P-last", "td3_sc": "TD3+SC",
          "sf": "SF", "sf_ewc": "SF+EWC", "sf_sc": "SF+SC", "sf_sc_xattn": "SF+SC+xattn"}
@@ -63,8 +64,9 @@ def t_ci(values, confidence=0.95):
     return float(x.mean()), float(x.mean() - half), float(x.mean() + half)
 
 
-def compare(a, op, b):
-    """The verdict of "a op b" for two (mean, low, high) intervals: "held", "not held" or "inconclusive"."""
+def compare(a, b):
+    """The verdict of "a > b" (or "a >= b") for two (mean, low, high) intervals: "held" (a's interval wholly above
+    b's), "not held" (wholly below) or "inconclusive" (they overlap)."""
     if a[1] > b[2]:
         return "held"
     if a[2] < b[1]:
@@ -126,11 +128,9 @@ def claims(by_cell):
                 lines.append(f"{label(a)} {op} {label(b)}: {len(ra)} and {len(rb)} seeds so far")
                 continue
             ia, ib = t_ci(list(map(run_measure, ra))), t_ci(list(map(run_measure, rb)))
-            verdict = compare(ia, op, ib)
-            if op == ">=" and verdict == "inconclusive":
-                verdict = "inconclusive (overlap: consistent with as good)"
-            verdicts.append(verdict.split(" (")[0])
-            lines.append(f"{label(a)} {fmt(ia, len(ra))} {op} {label(b)} {fmt(ib, len(rb))}: {verdict}")
+            verdicts.append(verdict := compare(ia, ib))
+            note = " (overlap: consistent with as good)" if op == ">=" and verdict == "inconclusive" else ""
+            lines.append(f"{label(a)} {fmt(ia, len(ra))} {op} {label(b)} {fmt(ib, len(rb))}: {verdict}{note}")
         rows.append((claim, statement, lines, combine(verdicts)))
     claim, statement, cell = ATTENTION_CLAIM
     diffs = [d for d in map(fast_minus_slow, by_cell.get(cell, [])) if d is not None]
@@ -138,7 +138,7 @@ def claims(by_cell):
         rows.append((claim, statement, [f"{label(cell)}: {len(diffs)} seeds with attention so far"], "pending"))
     else:
         interval = t_ci(diffs)
-        verdict = compare(interval, ">", (0.0, 0.0, 0.0))
+        verdict = compare(interval, (0.0, 0.0, 0.0))
         rows.append((claim, statement, [f"attention on u2..u5 minus on u6..u9 (uniform: 0): "
                                         f"{fmt(interval, len(diffs))}: {verdict}"], verdict))
     return rows
@@ -168,9 +168,8 @@ def main(argv=None):
     if not Path(args.runs).exists():
         print(f"error: no such folder or file: {args.runs}", file=sys.stderr)
         return 2
-    named = {c for _, _, comparisons in CLAIMS for a, _, b in comparisons for c in (a, b)} | {ATTENTION_CLAIM[2]}
     exps = {key: by_cell for key, by_cell in experiments(plot.load_runs(args.runs), set(args.seeds or ())).items()
-            if named & set(by_cell)}  # e.g. four rooms (the DQN scripts) left out
+            if CELLS & set(by_cell)}  # e.g. four rooms (the DQN scripts) left out
     if not exps:
         print(f"error: no finished run of a claim's cell under {args.runs}", file=sys.stderr)
         return 2
