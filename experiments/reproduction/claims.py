@@ -149,13 +149,15 @@ def markdown(rows, by_cell):
              "| --- | --- | --- | --- |"]
     for claim, statement, measured, verdict in rows:
         lines.append(f"| ({claim}) | {statement} | {'<br>'.join(measured)} | **{verdict}** |")
-    lines += ["", "| cell | seeds | mean evaluation return | last evaluation | AUC / 1e6 |", "| --- | --- | --- | --- | --- |"]
+    lines += ["", "| cell | mean evaluation return | each seed's (seed: value) | last evaluation | AUC / 1e6 |",
+              "| --- | --- | --- | --- | --- |"]
     for cell, rs in sorted(by_cell.items(), key=lambda kv: (kv[0][1] != SEVERE, label(kv[0]))):
-        n = len(rs)
+        rs, n = sorted(rs, key=lambda r: r["seed"]), len(rs)
         last = t_ci([r["summary"]["eval_returns"][-1] for r in rs])
         auc = t_ci([r["summary"]["auc"] / 1e6 for r in rs])
-        lines.append(f"| {label(cell)} | {', '.join(str(r['seed']) for r in sorted(rs, key=lambda r: r['seed']))} | "
-                     f"{fmt(t_ci(list(map(run_measure, rs))), n)} | {fmt(last, n)} | {fmt(auc, n)} |")
+        each = ", ".join(f"{r['seed']}: {run_measure(r):.1f}" for r in rs)
+        lines.append(f"| {label(cell)} | {fmt(t_ci(list(map(run_measure, rs))), n)} | {each} | {fmt(last, n)} | "
+                     f"{fmt(auc, n)} |")
     return "\n".join(lines) + "\n"
 
 
