@@ -217,6 +217,8 @@ def test_claims_on_hand_made_runs(tmp_path):
     (_, _, lines, _), = [r for r in rows if r[0] == "c"]
     assert lines[1].endswith(": inconclusive")  # TD3+SC 60 against TD3 62: the intervals overlap
     assert len(by_cell[("td3", "severe", None)]) == 3
+    (_, _, (line,), _), = [r for r in rows if r[0] == "e"]  # per seed 4 x 0.2 - 4 x (0.125 + 0.005 noise)
+    assert "0.300 [0.250, 0.350] (n = 3) (each seed: 2: 0.320, 3: 0.300, 4: 0.280): held" in line
     export = tmp_path / "runs.json"
     export.write_text(json.dumps(dict(runs=[{k: v for k, v in r.items() if k != "dir"} for r in runs])))
     assert claims.main([str(export), "--seeds", "2", "3", "4", "--out", str(tmp_path / "claims.md")]) == 0

@@ -111,9 +111,10 @@ def label(cell):
     return f"{NAMES.get(script, script)} ({severity}{'' if k is None else f', K = {k}'})"
 
 
-def fmt(interval, n):
+def fmt(interval, n, digits=1):
     mean, low, high = interval
-    return f"{mean:.1f} [{low:.1f}, {high:.1f}] (n = {n})" if n > 1 else f"{mean:.1f} (n = {n})"
+    return (f"{mean:.{digits}f} [{low:.{digits}f}, {high:.{digits}f}] (n = {n})" if n > 1
+            else f"{mean:.{digits}f} (n = {n})")
 
 
 def claims(by_cell):
@@ -133,14 +134,17 @@ def claims(by_cell):
             lines.append(f"{label(a)} {fmt(ia, len(ra))} {op} {label(b)} {fmt(ib, len(rb))}: {verdict}{note}")
         rows.append((claim, statement, lines, combine(verdicts)))
     claim, statement, cell = ATTENTION_CLAIM
-    diffs = [d for d in map(fast_minus_slow, by_cell.get(cell, [])) if d is not None]
-    if len(diffs) < 2:
-        rows.append((claim, statement, [f"{label(cell)}: {len(diffs)} seeds with attention so far"], "pending"))
+    seeds = {r["seed"]: d for r in sorted(by_cell.get(cell, []), key=lambda r: r["seed"])
+             if (d := fast_minus_slow(r)) is not None}
+    if len(seeds) < 2:
+        rows.append((claim, statement, [f"{label(cell)}: {len(seeds)} seeds with attention so far"], "pending"))
     else:
-        interval = t_ci(diffs)
+        interval = t_ci(list(seeds.values()))
         verdict = compare(interval, (0.0, 0.0, 0.0))
-        rows.append((claim, statement, [f"attention on u2..u5 minus on u6..u9 (uniform: 0): "
-                                        f"{fmt(interval, len(diffs))}: {verdict}"], verdict))
+        each = ", ".join(f"{seed}: {d:.3f}" for seed, d in seeds.items())
+        rows.append((claim, statement, [f"{label(cell)}, attention on u2..u5 minus on u6..u9 (uniform: 0): "
+                                        f"{fmt(interval, len(seeds), digits=3)} (each seed: {each}): {verdict}"],
+                     verdict))
     return rows
 
 
