@@ -227,7 +227,8 @@ def test_claims_on_hand_made_runs(tmp_path):
     export.write_text(json.dumps(dict(runs=[claim_run("dqn", "severe", 2, [0.0], env_id="fourrooms")])))
     assert claims.main([str(export)]) == 2 and claims.main([str(tmp_path / "nothing")]) == 2
     table = claims.markdown(rows, by_cell)
-    assert "| (a) |" in table and "**held**" in table and "| TD3 (severe) | 62.0 [59.5, 64.5] (n = 3) | 2: 61.0, 3: 62.0, 4: 63.0 |" in table
+    assert "| (a) |" in table and "**held**" in table
+    assert "| TD3 (severe) | 62.0 [59.5, 64.5] (n = 3) | 2: 61.0, 3: 62.0, 4: 63.0 |" in table
 
 
 def test_bad_input_exits_2_before_any_work(tmp_path, capsys):
