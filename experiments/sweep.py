@@ -248,27 +248,51 @@ def fmt_time(seconds):
 
 
 class Progress:
-    """Whole-sweep progress: runs done / running / failed, and an ETA from the env steps finished so far."""
+    """Whole-sweep progress: runs done / running / failed, and an ETA. Scripts differ several-fold in speed (the
+    cross-attention ones ~5x slower than td3), so each run left is timed at the pace (seconds an env step, one
+    worker) of its script's finished runs, or of all finished runs while its script has none; a running run is
+    credited with the time it has run so far."""
 
-    def __init__(self, total_runs, total_steps, skipped, stream=None):
-        self.total_runs, self.total_steps, self.skipped = total_runs, total_steps, skipped
+    def __init__(self, left, skipped, workers=1, stream=None):
+        self.left = dict(left)  # run -> env steps it will run
+        self.total_runs, self.skipped, self.workers = len(self.left), skipped, workers
         self.stream = stream or sys.stderr
-        self.done = self.failed = self.steps_done = self.steps_failed = 0
+        self.done = self.failed = 0
+        self.started = {}  # run -> when it was launched
+        self.pace = {}  # script -> [seconds, env steps] of its runs that ended ok
         self.start = time.time()
 
-    def finished(self, steps, ok):
-        """A run ended: its steps count towards the rate if it ended ok; either way they are no longer left."""
+    def launched(self, run, now=None):
+        self.started[run] = now or time.time()
+
+    def finished(self, run, ok, now=None):
+        """A run ended: its time and steps set its script's pace if it ended ok; either way they are no longer left."""
+        steps, seconds = self.left.pop(run), (now or time.time()) - self.started.pop(run)
         if ok:
-            self.done, self.steps_done = self.done + 1, self.steps_done + steps
+            self.done += 1
+            pace = self.pace.setdefault(run.script, [0.0, 0])
+            pace[0], pace[1] = pace[0] + seconds, pace[1] + steps
         else:
-            self.failed, self.steps_failed = self.failed + 1, self.steps_failed + steps
+            self.failed += 1
+
+    def eta(self, now):
+        """Seconds left: the runs' time left spread over the workers, and at least the longest run's; None before a
+        first run has ended ok."""
+        all_steps = sum(steps for _, steps in self.pace.values())
+        if not all_steps:
+            return None
+        overall = sum(sec for sec, _ in self.pace.values()) / all_steps
+        per_step = {script: sec / steps for script, (sec, steps) in self.pace.items() if steps}
+        rest = [max(0.0, steps * per_step.get(run.script, overall) - (now - self.started.get(run, now)))
+                for run, steps in self.left.items()]
+        return max(sum(rest) / self.workers, max(rest, default=0.0))
 
     def line(self, running, now=None):
-        elapsed = (now or time.time()) - self.start
-        left = self.total_steps - self.steps_done - self.steps_failed
-        eta = fmt_time(left / (self.steps_done / elapsed)) if self.steps_done and elapsed > 0 else "-"
+        now = now or time.time()
+        eta = self.eta(now)
         return (f"sweep: {self.done + self.failed}/{self.total_runs} runs finished ({self.done} ok, {self.failed} "
-                f"failed), {running} running, {self.skipped} skipped as done; elapsed {fmt_time(elapsed)} ETA {eta}")
+                f"failed), {running} running, {self.skipped} skipped as done; elapsed {fmt_time(now - self.start)} "
+                f"ETA {'-' if eta is None else fmt_time(eta)}")
 
     def show(self, running):
         print(self.line(running), file=self.stream, flush=True)
@@ -277,8 +301,8 @@ class Progress:
 def run_local(runs, runs_dir, algorithms_dir, workers, threads, interval=10.0):
     """A pool of `workers` runs at a time; returns the number of failed runs (130 after a Ctrl-C)."""
     todo = [r for r in runs if state(runs_dir / r.name)[0] != "done"]
-    left = {r: steps_left(r, runs_dir / r.name) for r in todo}  # the ETA's steps: a resumed run runs only its rest
-    progress = Progress(len(todo), sum(left.values()), len(runs) - len(todo))
+    # the ETA's steps: a resumed run runs only its rest
+    progress = Progress({r: steps_left(r, runs_dir / r.name) for r in todo}, len(runs) - len(todo), workers)
     queue, running, stopping = list(todo), {}, False
     last_line = 0.0
     signal.signal(signal.SIGINT, signal.default_int_handler)  # even where started with SIGINT ignored (nohup, &)
@@ -288,13 +312,14 @@ def run_local(runs, runs_dir, algorithms_dir, workers, threads, interval=10.0):
             while queue and len(running) < workers and not stopping:
                 run = queue.pop(0)
                 running[run] = launch(run, runs_dir / run.name, algorithms_dir, threads)
+                progress.launched(run)
             for run, (proc, log) in list(running.items()):
                 rc = proc.poll()
                 if rc is None:
                     continue
                 log.close()
                 del running[run]
-                progress.finished(left[run], rc == 0)
+                progress.finished(run, rc == 0)
                 if rc != 0:
                     print(f"sweep: {run.name} exited with status {rc}; log in {runs_dir / run.name / 'log.txt'}",
                           file=sys.stderr, flush=True)

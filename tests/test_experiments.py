@@ -267,14 +267,26 @@ def test_slurm_job_list_and_parameters(tmp_path):
     assert requeued.function.run == jobs[1].run and requeued.function.cell_dir == jobs[1].cell_dir
 
 
-def test_progress_line_counts_and_eta():
-    p = sweep.Progress(total_runs=4, total_steps=1000, skipped=2)
-    assert p.line(running=2, now=p.start + 5).endswith("ETA -")
-    p.finished(250, ok=True)
-    p.finished(250, ok=False)  # a failed run's steps are not left to do, and not part of the rate
-    line = p.line(running=2, now=p.start + 10)
-    assert "2/4 runs finished (1 ok, 1 failed), 2 running, 2 skipped" in line
-    assert line.endswith("elapsed 0:00:10 ETA 0:00:20")  # 500 steps left at 25 steps/s
+def test_progress_line_counts_and_eta_at_each_scripts_pace():
+    a, b, c, d, e = (sweep.Run(script, "cheetah", "periodic", "severe", "cpu", (), seed)
+                     for script, seed in (("td3", 1), ("td3", 2), ("sf_sc_xattn", 1), ("sf", 1), ("td3", 3)))
+    p = sweep.Progress({a: 100, b: 100, c: 100, d: 100, e: 100}, skipped=2, workers=2)
+    t0 = p.start
+    p.launched(a, t0)
+    p.launched(c, t0)
+    assert p.line(running=2, now=t0 + 5).endswith("ETA -")  # no run has ended yet
+    p.finished(a, ok=True, now=t0 + 10)  # td3: 0.1 s a step
+    p.launched(b, t0 + 10)
+    # c (no pace of its own: all runs', 0.1) 10 s less the 10 it ran, b 10, d 10, e 10: 30 s over 2 workers
+    assert p.line(running=2, now=t0 + 10).endswith("elapsed 0:00:10 ETA 0:00:15")
+    p.finished(c, ok=True, now=t0 + 50)  # cross-attention: 0.5 s a step; all runs: 60 s / 200 steps
+    p.launched(e, t0 + 40)
+    p.finished(e, ok=False, now=t0 + 50)
+    # b ran 40 s of its 10: 0; d (sf: no pace, all ok runs' 0.3 s a step) 30 s; a failed run is not in the pace
+    line = p.line(running=1, now=t0 + 50)
+    assert "3/5 runs finished (2 ok, 1 failed), 1 running, 2 skipped" in line
+    assert line.endswith("ETA 0:00:30")  # 30 s in all over 2 workers, but the one run alone takes 30 s
+    assert p.pace == {"td3": [10.0, 100], "sf_sc_xattn": [50.0, 100]}
 
 
 # Statistics ------------------------------------------------------------------------------------------------------
