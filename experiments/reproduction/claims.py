@@ -157,11 +157,11 @@ def markdown(rows, by_cell):
               "| --- | --- | --- | --- | --- |"]
     for cell, rs in sorted(by_cell.items(), key=lambda kv: (kv[0][1] != SEVERE, label(kv[0]))):
         rs, n = sorted(rs, key=lambda r: r["seed"]), len(rs)
+        measures = [run_measure(r) for r in rs]
         last = t_ci([r["summary"]["eval_returns"][-1] for r in rs])
         auc = t_ci([r["summary"]["auc"] / 1e6 for r in rs])
-        each = ", ".join(f"{r['seed']}: {run_measure(r):.1f}" for r in rs)
-        lines.append(f"| {label(cell)} | {fmt(t_ci(list(map(run_measure, rs))), n)} | {each} | {fmt(last, n)} | "
-                     f"{fmt(auc, n)} |")
+        each = ", ".join(f"{r['seed']}: {m:.1f}" for r, m in zip(rs, measures))
+        lines.append(f"| {label(cell)} | {fmt(t_ci(measures), n)} | {each} | {fmt(last, n)} | {fmt(auc, n)} |")
     return "\n".join(lines) + "\n"
 
 
