@@ -180,12 +180,25 @@ def state(cell_dir):
     return "rerun", latest
 
 
+def checkpoint_step(run_dir):
+    """The env step a run's checkpoint was written at (its loop's global_step), None where it cannot be read. torch
+    is imported only here; mmap reads the pickled dict and leaves the tensors (the replay memory) on disk."""
+    try:
+        import torch
+        return int(torch.load(run_dir / "checkpoint.pt", map_location="cpu", mmap=True,
+                              weights_only=False)["loop"]["global_step"])
+    except Exception:  # a torn or foreign file: the step is unknown, the run is not
+        return None
+
+
 def steps_left(run, cell_dir):
-    """The env steps a launch of this cell will run: all of them, less those of a checkpointed run to resume (its
-    interrupted summary's global_step, where it wrote one: the step it stopped and checkpointed at)."""
+    """The env steps a launch of this cell will run: all of them, less those of a checkpointed run to resume: the
+    step its interrupted summary names, or, for a run killed without one (SIGKILL, a lost machine), its checkpoint's."""
     what, latest = state(cell_dir)
-    done = (read_summary(latest) or {}).get("global_step", 0) if what == "resume" else 0
-    return max(0, env_steps(run) - int(done or 0))
+    done = 0
+    if what == "resume":
+        done = (read_summary(latest) or {}).get("global_step") or checkpoint_step(latest) or 0
+    return max(0, env_steps(run) - int(done))
 
 
 def command(run, cell_dir, algorithms_dir, python=sys.executable):

@@ -13,6 +13,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import torch
 
 from util import ROOT, user_env
 
@@ -108,7 +109,9 @@ def test_cell_states_on_hand_made_run_folders(tmp_path):
     newer = fake_run_folder(cell, 200, "interrupted", checkpoint=True)
     assert sweep.state(cell) == ("resume", newer)  # the latest by its unix time, not the older
     total = sweep.env_steps(run)
-    assert sweep.steps_left(run, cell) == total  # an interrupted summary without a step: the whole run
+    assert sweep.steps_left(run, cell) == total  # no step in the summary, an unreadable checkpoint: the whole run
+    torch.save({"loop": {"global_step": 40}}, newer / "checkpoint.pt")
+    assert sweep.steps_left(run, cell) == total - 40  # killed without a summary's step: the checkpoint's
     (newer / "summary.json").write_text(json.dumps({"status": "interrupted", "global_step": 30}))
     assert sweep.steps_left(run, cell) == total - 30  # the sweep's ETA counts only the rest of a resumed run
     assert sweep.command(run, cell, "algos", python="py")[0] == ["py", str(Path("algos") / "td3.py"), "--resume",
