@@ -15,6 +15,8 @@ a run whose summary.json says "ok" is skipped, one with a checkpoint.pt is resum
 moved into `{cell}/stale/` and run again.
 """
 import argparse
+import difflib
+import fcntl
 import json
 import os
 import shlex
@@ -24,7 +26,8 @@ import subprocess
 import sys
 import time
 import tomllib
-from dataclasses import asdict, dataclass
+from collections import defaultdict
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -183,6 +186,8 @@ def state(cell_dir):
 def checkpoint_step(run_dir):
     """The env step a run's checkpoint was written at (its loop's global_step), None where it cannot be read. torch
     is imported only here; mmap reads the pickled dict and leaves the tensors (the replay memory) on disk."""
+    if str(ROOT) not in sys.path:  # the checkpoint pickles objects of envs.py; sys.path[0] is experiments/
+        sys.path.insert(1, str(ROOT))
     try:
         import torch
         return int(torch.load(run_dir / "checkpoint.pt", map_location="cpu", mmap=True,
@@ -201,12 +206,16 @@ def steps_left(run, cell_dir):
     return max(0, env_steps(run) - int(done))
 
 
+RESUME_FLAGS = ("--no-progress",)  # flags a script's --resume does not restore (its Args: progress)
+
+
 def command(run, cell_dir, algorithms_dir, python=sys.executable):
     """(the command line, what it does): a fresh run, a resume from the cell's checkpoint, or a rerun."""
     what, latest = state(cell_dir)
     script = str(Path(algorithms_dir) / f"{run.script}.py")
-    if what == "resume":
-        return [python, script, "--resume", str(latest)], what
+    if what == "resume":  # the checkpoint restores every flag but these, which a resume takes from its command line
+        again = [f for f in run.flags if f in RESUME_FLAGS]
+        return [python, script, "--resume", str(latest), *again], what
     return [python, script, "--seed", str(run.seed), "--env-id", run.env_id, "--drift", run.drift,
             "--severity", run.severity, "--exp-name", run.exp_name, "--runs-dir", str(cell_dir), *run.flags], what
 
@@ -232,26 +241,69 @@ def prepare(run, cell_dir):
         shutil.move(str(latest), str(cell_dir / "stale" / latest.name))
 
 
-def launch(run, cell_dir, algorithms_dir, threads=None):
-    """Start one cell (fresh, resumed or rerun), its output appended to {cell}/log.txt; returns (Popen, log)."""
-    prepare(run, cell_dir)
+class CellBusy(RuntimeError):
+    """Another sweep or job runs this cell now (it holds the lock on its log.txt)."""
+
+
+def launch(run, cell_dir, algorithms_dir, threads=None, ignore=(signal.SIGUSR2,)):
+    """Start one cell (fresh, resumed or rerun), its output appended to {cell}/log.txt; returns (Popen, log). The
+    open log holds a lock for the run's life: a second sweep or job on the same cell raises CellBusy, so two runs
+    never --resume one run folder at once. `ignore`: signals the run starts with ignored (see ignore_signals)."""
+    cell_dir.mkdir(parents=True, exist_ok=True)
+    log = open(cell_dir / "log.txt", "a")
+    try:
+        fcntl.flock(log, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except OSError:
+        log.close()
+        raise CellBusy(f"cell {run.name} is being run by another sweep or job (its log.txt is locked)") from None
+    try:
+        prepare(run, cell_dir)
+    except BaseException:
+        log.close()
+        raise
     cmd, what = command(run, cell_dir, algorithms_dir)
     env = dict(os.environ)
     if threads:
         env.update(OMP_NUM_THREADS=str(threads), MKL_NUM_THREADS=str(threads))
-    log = open(cell_dir / "log.txt", "a")
     log.write(f"# {time.strftime('%Y-%m-%d %H:%M:%S')} {what}: {shlex.join(cmd)}\n")
     log.flush()
     print(f"sweep: {what} {run.name}", file=sys.stderr, flush=True)
     # its own process group: a Ctrl-C reaches the sweep alone, which passes it on once (a second one kills a run)
     return subprocess.Popen(cmd, cwd=ROOT, env=env, stdout=log, stderr=subprocess.STDOUT,
-                            preexec_fn=ignore_usr2, process_group=0), log
+                            preexec_fn=lambda: ignore_signals(ignore), process_group=0), log
 
 
-def ignore_usr2():
-    """In the run's process before exec (the setting survives exec): Slurm's time-limit signal (USR2) may reach
-    every process of the job, and would kill the script before the job's checkpoint() stops it with SIGINT."""
-    signal.signal(signal.SIGUSR2, signal.SIG_IGN)
+def ignore_signals(signals):
+    """In the run's process before exec (the setting survives exec): Slurm signals every process of a job step, its
+    own process group or not: USR2 at the time limit (--signal), SIGTERM on pre-emption (without
+    preempt_send_user_signal). Either would kill the script mid-episode; the job stops it with SIGINT instead."""
+    for sig in signals:
+        signal.signal(sig, signal.SIG_IGN)
+
+
+def is_error(line):
+    """`SomeError: ...` (a traceback's last line) or `error: ...` (a script's bad-input line)."""
+    name = line.split(":", 1)[0]
+    return ":" in line and (name == "error" or ": error:" in line or (name.replace(".", "").isidentifier()
+                                               and name.endswith(("Error", "Exception", "Exit", "Interrupt"))))
+
+
+def error_line(text):
+    """The line that says what went wrong in a traceback or a log: its last error line, else its last line."""
+    lines = [line.strip() for line in str(text).splitlines() if line.strip()]
+    return next((line for line in reversed(lines) if is_error(line)), lines[-1] if lines else "")
+
+
+def log_error(cell_dir):
+    """The script's error line in the tail of the cell's log.txt, or "" (it ended without a traceback)."""
+    try:
+        with open(cell_dir / "log.txt", "rb") as f:
+            f.seek(max(0, f.seek(0, 2) - 20_000))
+            tail = f.read().decode(errors="replace")
+    except OSError:
+        return ""
+    tail = tail.rsplit("\n# ", 1)[-1]  # this attempt's output only (each starts with a '# date what: cmd' line)
+    return next((line.strip() for line in reversed(tail.splitlines()) if is_error(line.strip())), "")
 
 
 # Local backend ---------------------------------------------------------------------------------------------------
@@ -303,9 +355,15 @@ class Progress:
     def line(self, running, now=None):
         now = now or time.time()
         eta = self.eta(now)
+        if eta is None:
+            eta = "-"
+        elif eta < 1 and running:  # the running runs are slower than their script's pace: their end is unknown
+            eta = "unknown (the running runs are past their script's pace)"
+        else:
+            eta = fmt_time(eta)
         return (f"sweep: {self.done + self.failed}/{self.total_runs} runs finished ({self.done} ok, {self.failed} "
                 f"failed), {running} running, {self.skipped} skipped as done; elapsed {fmt_time(now - self.start)} "
-                f"ETA {'-' if eta is None else fmt_time(eta)}")
+                f"ETA {eta}")
 
     def show(self, running):
         print(self.line(running), file=self.stream, flush=True)
@@ -314,6 +372,9 @@ class Progress:
 def run_local(runs, runs_dir, algorithms_dir, workers, threads, interval=10.0):
     """A pool of `workers` runs at a time; returns the number of failed runs (130 after a Ctrl-C)."""
     todo = [r for r in runs if state(runs_dir / r.name)[0] != "done"]
+    if not todo:
+        print(f"sweep: {len(runs)} runs, all done", file=sys.stderr)
+        return 0
     # the ETA's steps: a resumed run runs only its rest
     progress = Progress({r: steps_left(r, runs_dir / r.name) for r in todo}, len(runs) - len(todo), workers)
     queue, running, stopping = list(todo), {}, False
@@ -324,8 +385,12 @@ def run_local(runs, runs_dir, algorithms_dir, workers, threads, interval=10.0):
         while queue or running:
             while queue and len(running) < workers and not stopping:
                 run = queue.pop(0)
-                running[run] = launch(run, runs_dir / run.name, algorithms_dir, threads)
                 progress.launched(run)
+                try:
+                    running[run] = launch(run, runs_dir / run.name, algorithms_dir, threads)
+                except CellBusy as e:
+                    progress.finished(run, False)
+                    print(f"sweep: {e}; not started", file=sys.stderr, flush=True)
             for run, (proc, log) in list(running.items()):
                 rc = proc.poll()
                 if rc is None:
@@ -334,8 +399,9 @@ def run_local(runs, runs_dir, algorithms_dir, workers, threads, interval=10.0):
                 del running[run]
                 progress.finished(run, rc == 0)
                 if rc != 0:
-                    print(f"sweep: {run.name} exited with status {rc}; log in {runs_dir / run.name / 'log.txt'}",
-                          file=sys.stderr, flush=True)
+                    error = log_error(runs_dir / run.name)
+                    print(f"sweep: {run.name} exited with status {rc}{f' ({error})' if error else ''}; log in "
+                          f"{runs_dir / run.name / 'log.txt'}", file=sys.stderr, flush=True)
             if time.time() - last_line >= interval or not (queue or running):
                 progress.show(len(running))
                 last_line = time.time()
@@ -359,48 +425,91 @@ def run_local(runs, runs_dir, algorithms_dir, workers, threads, interval=10.0):
 
 
 # Slurm backend (submitit) ----------------------------------------------------------------------------------------
-class Job:
-    """A submitit job running one cell; on pre-emption or time limit it stops its run (a checkpoint at the end of
-    the episode), and the requeued job resumes the run from that checkpoint."""
+STOP_SIGNALS = (signal.SIGUSR2, signal.SIGTERM)  # the time limit's --signal (and pre-emption's with
+# preempt_send_user_signal); pre-emption's without it
 
-    def __init__(self, run, cell_dir, algorithms_dir, threads, grace=270):
+
+class Job:
+    """A submitit job running one cell. On Slurm's time-limit signal (USR2) or pre-emption (USR2 or SIGTERM, by the
+    cluster's settings) it Ctrl-Cs its run (a checkpoint at the end of the episode), requeues itself as soon as the
+    run has exited, and the requeued job resumes the run from that checkpoint (docs/experiments.md)."""
+
+    def __init__(self, run, cell_dir, algorithms_dir, threads, grace=270, max_requeues=100):
         self.run, self.cell_dir, self.algorithms_dir, self.threads = run, Path(cell_dir), algorithms_dir, threads
         self.grace = grace  # seconds the stopped run may take to reach its episode end and write its checkpoint
+        self.max_requeues = max_requeues
         self._proc = None
+        self._stop = []
 
     def __getstate__(self):
-        return {k: v for k, v in self.__dict__.items() if k != "_proc"}
+        return {k: v for k, v in self.__dict__.items() if k not in ("_proc", "_stop")}
 
     def __setstate__(self, d):
-        self.__dict__.update(d, _proc=None)
+        self.__dict__.update(d, _proc=None, _stop=[])
 
     def __call__(self):
-        self._proc, log = launch(self.run, self.cell_dir, self.algorithms_dir, self.threads)
+        try:  # ours, not submitit's: its SIGTERM handler ignores the signal, its USR2 one can wait only to time out
+            for sig in STOP_SIGNALS:
+                signal.signal(sig, lambda signum, frame: self._stop.append(signum))
+        except ValueError:  # not the main thread (a test): no signals
+            pass
+        self._proc, log = launch(self.run, self.cell_dir, self.algorithms_dir, self.threads, ignore=STOP_SIGNALS)
         with log:
-            rc = self._proc.wait()
+            rc = self._watch()
+        if self._stop and rc != 0:
+            self.requeue()
         if rc != 0:
-            raise RuntimeError(f"{self.run.name} exited with status {rc}; log in {self.cell_dir / 'log.txt'}")
+            error = log_error(self.cell_dir)
+            raise RuntimeError(f"{self.run.name} exited with status {rc}{f' ({error})' if error else ''}; log in "
+                               f"{self.cell_dir / 'log.txt'}")
         return self.run.name
 
+    def _watch(self):
+        """Poll the run (a blocking wait() would hold Popen's lock against the signal handler's); on a stop signal
+        Ctrl-C it once, and kill it `grace` seconds later (its last periodic checkpoint stays)."""
+        deadline = None
+        while (rc := self._proc.poll()) is None:
+            if self._stop and deadline is None:
+                print(f"sweep: job got {signal.Signals(self._stop[0]).name}: stopping the run for a checkpoint",
+                      file=sys.stderr, flush=True)
+                self._proc.send_signal(signal.SIGINT)
+                deadline = time.time() + self.grace
+            elif deadline is not None and time.time() > deadline:
+                self._proc.kill()
+            time.sleep(0.1)
+        return rc
+
+    def requeue(self):
+        """Requeue this job (its cell resumes from the checkpoint) and exit without a result: a SystemExit, which
+        submitit lets through, as its own requeue does. Outside Slurm, or requeued too often: a failed job."""
+        job = os.environ.get("SLURM_JOB_ID")
+        if os.environ.get("SLURM_ARRAY_JOB_ID"):
+            job = f"{os.environ['SLURM_ARRAY_JOB_ID']}_{os.environ['SLURM_ARRAY_TASK_ID']}"
+        restarts = int(os.environ.get("SLURM_RESTART_COUNT") or 0)
+        if job is None or restarts >= self.max_requeues:
+            why = "not a Slurm job" if job is None else f"requeued {restarts} times already (--max-requeues)"
+            raise RuntimeError(f"{self.run.name} was stopped and not requeued ({why}); rerun the sweep to resume it")
+        subprocess.run(["scontrol", "requeue", job], check=True, timeout=60)
+        print(f"sweep: requeued job {job} (requeue {restarts + 1}); it resumes {self.run.name}", file=sys.stderr,
+              flush=True)
+        sys.exit(-1)
+
     def checkpoint(self, *args, **kwargs):
-        """submitit calls this on the time-limit / pre-emption signal: Ctrl-C the run, wait for its checkpoint."""
+        """submitit's own signal handler (only before __call__ has put ours in place): the same cell, requeued."""
         import submitit
 
-        if self._proc is not None and self._proc.poll() is None:
-            self._proc.send_signal(signal.SIGINT)
-            try:
-                self._proc.wait(timeout=self.grace)
-            except subprocess.TimeoutExpired:
-                self._proc.kill()  # the last periodic checkpoint stays
         return submitit.helpers.DelayedSubmission(Job(self.run, self.cell_dir, self.algorithms_dir, self.threads,
-                                                      self.grace))
+                                                      self.grace, self.max_requeues))
+
+
+def gpus(args):
+    return args.gpus if args.gpus is not None else (0 if args.backend == "submitit-local" else 1)
 
 
 def slurm_parameters(args):
     """submitit's parameters for the executor (AutoExecutor drops the slurm_* ones on the local cluster)."""
-    gpus = args.gpus if args.gpus is not None else (0 if args.backend == "submitit-local" else 1)
     params = dict(name=args.job_name, timeout_min=args.time, cpus_per_task=args.cpus_per_task,
-                  gpus_per_node=gpus, slurm_array_parallelism=args.array_parallelism,
+                  gpus_per_node=gpus(args), slurm_array_parallelism=args.array_parallelism,
                   slurm_signal_delay_s=args.signal_delay, nodes=1, tasks_per_node=1, mem_gb=args.mem_gb)
     if args.partition:
         params["slurm_partition"] = args.partition
@@ -411,10 +520,159 @@ def slurm_parameters(args):
     return params
 
 
-def jobs(runs, runs_dir, algorithms_dir, threads, grace=270):
-    """The job list: one Job per cell that is not done."""
-    return [Job(r, runs_dir / r.name, algorithms_dir, threads, grace) for r in runs
-            if state(runs_dir / r.name)[0] != "done"]
+def jobs(runs, runs_dir, algorithms_dir, threads, grace=270, max_requeues=100, queued=None):
+    """The job list: one Job per cell that is not done and not queued or running in Slurm (`queued`: cell names)."""
+    return [Job(r, runs_dir / r.name, algorithms_dir, threads, grace, max_requeues) for r in runs
+            if state(runs_dir / r.name)[0] != "done" and r.name not in (queued or ())]
+
+
+def slurm_command(cmd):
+    """The stdout of a Slurm command (sinfo, squeue), or None where it is absent or fails."""
+    try:
+        out = subprocess.run(cmd, capture_output=True, text=True, timeout=60)
+    except (OSError, subprocess.TimeoutExpired):
+        return None
+    return out.stdout if out.returncode == 0 else None
+
+
+def squeue():
+    """{job id: (state, reason)} of this user's jobs in the queue, one per array task (123_4), or None."""
+    out = slurm_command(["squeue", "--me", "-h", "-r", "-o", "%i|%T|%r"])
+    if out is None:
+        return None
+    return {i: (st, reason) for i, st, reason in (line.split("|", 2) for line in out.splitlines() if line.count("|") == 2)}
+
+
+def queued_cells(runs, runs_dir, queue):
+    """{cell name: job id} of the cells whose last submitted job (slurm.json in the cell) is still in the queue."""
+    out = {}
+    for run in runs:
+        try:
+            job = json.loads((runs_dir / run.name / "slurm.json").read_text())["job_id"]
+        except (OSError, ValueError, KeyError):
+            continue
+        if job in queue:
+            out[run.name] = job
+    return out
+
+
+def parse_minutes(text):
+    """Slurm's time format ([D-]HH:MM:SS, MM:SS, infinite) in minutes; None for no limit."""
+    if text in ("infinite", "UNLIMITED", "n/a", ""):
+        return None
+    days, _, rest = text.rpartition("-")
+    parts = [int(x) for x in rest.split(":")]
+    h, m, sec = ([0] * (3 - len(parts)) + parts) if len(parts) > 1 else (0, parts[0], 0)
+    return int(days or 0) * 1440 + h * 60 + m + (sec > 0)
+
+
+def gres_gpus(gres):
+    """GPUs a node has from its sinfo gres (gpu:a100:4(S:0-1),...): 0 without any."""
+    total = 0
+    for item in gres.split(","):
+        fields = item.split("(")[0].split(":")
+        if fields[0] == "gpu":
+            total += int(fields[-1]) if fields[-1].isdigit() else 1
+    return total
+
+
+def resource_problems(args, sinfo_out):
+    """What of the job request no node of the partition can give (sinfo -h -N -o '%P|%c|%m|%G|%l'): [lines]."""
+    nodes = defaultdict(list)
+    default = None
+    for line in sinfo_out.splitlines():
+        if line.count("|") != 4:
+            continue
+        part, cpus, mem, gres, limit = line.split("|")
+        if part.endswith("*"):
+            part = default = part[:-1]
+        nodes[part].append((int(cpus.rstrip("+")), int(mem.rstrip("+")), gres_gpus(gres), parse_minutes(limit)))
+    part = args.partition or default
+    if part is None:
+        return ["no --partition and the cluster has no default partition"]
+    if part not in nodes:
+        return [f"no partition {part!r} (sinfo lists {', '.join(sorted(nodes))})"]
+    cpus, mem, gpu = (max(n[i] for n in nodes[part]) for i in range(3))
+    limit = nodes[part][0][3]
+    problems = []
+    if args.cpus_per_task > cpus:
+        problems.append(f"--cpus-per-task {args.cpus_per_task}: the largest node of partition {part} has {cpus} CPUs")
+    if args.mem_gb * 1024 > mem:
+        problems.append(f"--mem-gb {args.mem_gb}: the largest node of partition {part} has {mem} MB")
+    if gpus(args) > gpu:
+        problems.append(f"--gpus {gpus(args)}: " + (f"no node of partition {part} has a GPU (--gpus 0 on CPU nodes)"
+                                                   if not gpu else f"the nodes of partition {part} have {gpu} GPUs"))
+    if limit is not None and args.time > limit:
+        problems.append(f"--time {args.time}: partition {part} allows at most {limit} minutes")
+    return problems
+
+
+def check_slurm(args):
+    """Bad Slurm requests, found before submitting: [error lines] (none where sinfo cannot tell)."""
+    if shutil.which("sbatch") is None:
+        return ["no sbatch on PATH: --backend slurm runs on a Slurm login node (experiments/slurm/local.sh up "
+                "starts a one-node Slurm here)"]
+    out = slurm_command(["sinfo", "-h", "-N", "-o", "%P|%c|%m|%G|%l"])
+    return resource_problems(args, out) if out else []
+
+
+def result_error(sub):
+    """The error line of a submitit job's result file ("" where it has none)."""
+    try:
+        import pickle
+
+        with open(sub.paths.result_pickle, "rb") as f:
+            outcome, value = pickle.load(f)
+        return error_line(value) if outcome == "error" else ""
+    except Exception:  # noqa: BLE001 - no result file, or a torn one
+        return ""
+
+
+def wait_slurm(todo, submitted, interval=10.0):
+    """Wait until every job has left Slurm's queue (squeue, not sacct: clusters without accounting); a job is ok when
+    its cell is done. A requeued job stays in the queue, so it is not failed; one cancelled while pending has no
+    result file and fails with that reason. Returns the number of failed jobs."""
+    left, failed, ok, misses, last = dict(zip((s.job_id for s in submitted), zip(todo, submitted))), 0, 0, {}, 0.0
+    start = time.time()
+    while left:
+        queue = squeue()
+        if queue is None:
+            print("sweep: squeue failed; trying again", file=sys.stderr, flush=True)
+            time.sleep(interval)
+            continue
+        for job_id, (job, sub) in list(left.items()):
+            if job_id in queue:
+                misses.pop(job_id, None)
+                continue
+            misses[job_id] = misses.get(job_id, 0) + 1
+            if misses[job_id] < 2:  # out of the queue twice in a row: a requeue never shows so
+                continue
+            del left[job_id]
+            if state(job.cell_dir)[0] == "done":
+                ok += 1
+                continue
+            failed += 1
+            why = result_error(sub) or log_error(job.cell_dir) or "it left the queue without a result (cancelled?)"
+            print(f"sweep: job {job_id} ({job.run.name}) failed: {why}; rerun the sweep to resume it",
+                  file=sys.stderr, flush=True)
+        if left and time.time() - last >= 60:
+            states = [queue[j][0] for j in left if j in queue]
+            print(f"sweep: {ok + failed}/{len(submitted)} jobs ended ({ok} ok, {failed} failed), "
+                  f"{states.count('RUNNING')} running, {len(left) - states.count('RUNNING')} queued; elapsed "
+                  f"{fmt_time(time.time() - start)}", file=sys.stderr, flush=True)
+            last = time.time()
+        if left:
+            time.sleep(min(interval, 2.0) if len(misses) else interval)
+    return failed
+
+
+def slurm_plan(args, n_jobs, runs_dir):
+    """The line --dry-run prints for the Slurm backend: what one sbatch would ask for."""
+    part = args.partition or "the default partition"
+    return (f"slurm: 1 array job of {n_jobs} tasks (at most {args.array_parallelism} at once), partition {part}, "
+            f"--time {args.time} min, {gpus(args)} GPUs, {args.cpus_per_task} CPUs, {args.mem_gb} GB a task, "
+            f"job name {args.job_name}, USR2 {args.signal_delay} s before the limit, requeued at most "
+            f"{args.max_requeues} times; logs in {runs_dir / 'submitit'}")
 
 
 def run_submitit(runs, runs_dir, algorithms_dir, args, cluster):
@@ -422,26 +680,50 @@ def run_submitit(runs, runs_dir, algorithms_dir, args, cluster):
     cluster). Returns the number of failed jobs (0 when not waiting)."""
     import submitit
 
-    todo = jobs(runs, runs_dir, algorithms_dir, args.cpus_per_task, grace=max(30, args.signal_delay - 30))
-    print(f"sweep: {len(todo)} jobs to submit, {len(runs) - len(todo)} runs already done", file=sys.stderr)
+    queued = {}
+    if cluster == "slurm":
+        queue = squeue()
+        if queue is None:
+            raise ValueError("squeue failed: cannot tell which cells are queued or running already")
+        queued = queued_cells(runs, runs_dir, queue)
+    todo = jobs(runs, runs_dir, algorithms_dir, args.cpus_per_task, grace=max(30, args.signal_delay - 30),
+                max_requeues=args.max_requeues, queued=queued)
+    done = len(runs) - len(todo) - len(queued)
+    print(f"sweep: {len(todo)} jobs to submit, {done} runs already done"
+          + (f", {len(queued)} queued or running already (jobs {', '.join(sorted(set(queued.values())))})"
+             if queued else ""), file=sys.stderr)
     if not todo:
         return 0
-    executor = submitit.AutoExecutor(folder=runs_dir / "submitit" / "%j", cluster=cluster)
+    folder = runs_dir / "submitit"
+    before = set(folder.rglob("*")) if folder.exists() else set()
+    executor = submitit.AutoExecutor(folder=folder / "%j", cluster=cluster)
     executor.update_parameters(**slurm_parameters(args))
-    with executor.batch():
-        submitted = [executor.submit(job) for job in todo]
-    print(f"sweep: submitted {len(submitted)} jobs ({submitted[0].job_id} ...); logs in {runs_dir / 'submitit'}",
+    try:
+        with executor.batch():
+            submitted = [executor.submit(job) for job in todo]
+    except Exception as e:  # noqa: BLE001 - sbatch refused: one line, and nothing of the attempt left behind
+        for path in sorted(set(folder.rglob("*")) - before, key=lambda p: len(p.parts), reverse=True):
+            path.rmdir() if path.is_dir() else path.unlink()
+        if not before and folder.exists() and not any(folder.iterdir()):
+            folder.rmdir()
+        raise ValueError(f"sbatch refused the jobs: {error_line(e)}") from None
+    for job, sub in zip(todo, submitted):  # a rerun leaves the cells of queued or running jobs alone
+        job.cell_dir.mkdir(parents=True, exist_ok=True)
+        (job.cell_dir / "slurm.json").write_text(json.dumps(dict(job_id=sub.job_id, submitted=time.time())))
+    print(f"sweep: submitted {len(submitted)} jobs ({submitted[0].job_id} ...); logs in {folder}",
           file=sys.stderr)
     if not (args.wait or cluster == "local"):
         return 0
-    failed = 0
-    for job, sub in zip(todo, submitted):
-        try:
-            sub.result()
-        except Exception as e:  # noqa: BLE001 - report every failed job, not only the first
-            failed += 1
-            print(f"sweep: job {sub.job_id} ({job.run.name}) failed: {str(e).strip().splitlines()[-1]}",
-                  file=sys.stderr)
+    if cluster == "slurm":
+        failed = wait_slurm(todo, submitted)
+    else:
+        failed = 0
+        for job, sub in zip(todo, submitted):
+            try:
+                sub.result()
+            except Exception as e:  # noqa: BLE001 - report every failed job, not only the first
+                failed += 1
+                print(f"sweep: job {sub.job_id} ({job.run.name}) failed: {error_line(e)}", file=sys.stderr)
     print(f"sweep: {len(todo) - failed} jobs ok, {failed} failed", file=sys.stderr)
     return failed
 
@@ -479,6 +761,8 @@ def parse_args(argv=None):
     s.add_argument("--signal-delay", type=int, default=300, help="seconds before the time limit at which a job "
                    "stops its run for a checkpoint (default 300)")
     s.add_argument("--job-name", default="fast-slow-sf", help="Slurm job name")
+    s.add_argument("--max-requeues", type=int, default=100, help="times a job may requeue itself after a time "
+                   "limit or pre-emption (default 100)")
     s.add_argument("--wait", action="store_true", help="wait for the jobs and report failures")
     return p.parse_args(argv)
 
@@ -493,14 +777,20 @@ def grid_runs(args):
                               severities=args.severities, seeds=args.seeds, flag_sets=flag_sets)))
 
 
-def dry_run(runs, runs_dir, missing, stream=None):
-    """Print one line per run (its state and env steps) and the totals; returns the totals dict."""
+def dry_run(runs, runs_dir, missing, stream=None, refused=None, queued=None):
+    """Print one line per run (its state and env steps) and the totals; returns the totals dict. `refused`: {cell
+    name: why} of the cells a real run refuses (run before with other flags); `queued`: {cell name: Slurm job}."""
     stream = stream or sys.stdout
+    refused, queued = refused or {}, queued or {}
     counts = {"new": 0, "rerun": 0, "resume": 0, "done": 0}
     for run in runs:
         what = state(runs_dir / run.name)[0]
         counts[what] += 1
         note = "  (script missing)" if run.script in missing else ""
+        if run.name in refused:
+            what, note = "REFUSED", f"  ({refused[run.name]})"
+        elif run.name in queued:
+            note += f"  (queued or running: Slurm job {queued[run.name]})"
         print(f"{what:6s} {env_steps(run):>11,d}  {run.name}  {shlex.join(run.flags)}{note}", file=stream)
     todo = [r for r in runs if state(runs_dir / r.name)[0] != "done"]
     totals = dict(runs=len(runs), env_steps=sum(env_steps(r) for r in runs), to_run=len(todo),
@@ -510,7 +800,30 @@ def dry_run(runs, runs_dir, missing, stream=None):
           f"{totals['env_steps_to_run']:,d} env steps; {counts['done']} done", file=stream)
     if missing:
         print(f"scripts not there yet: {', '.join(sorted(missing))}", file=stream)
+    if refused:
+        print(f"refused: {len(refused)} cells were run with other flags (a real run exits 2)", file=stream)
     return totals
+
+
+def refusals(runs, runs_dir):
+    """{cell name: why} of the cells check_flags refuses."""
+    out = {}
+    for run in runs:
+        try:
+            check_flags(run, runs_dir / run.name)
+        except ValueError as e:
+            out[run.name] = str(e)
+    return out
+
+
+def missing_scripts(runs, algorithms_dir):
+    """{script: ' (did you mean x?)' or ''} of the scripts not in algorithms_dir."""
+    there = [p.stem for p in Path(algorithms_dir).glob("*.py")]
+    out = {}
+    for script in sorted({r.script for r in runs if not (Path(algorithms_dir) / f"{r.script}.py").exists()}):
+        close = difflib.get_close_matches(script, there, n=3)
+        out[script] = f" (did you mean {' or '.join(close)}?)" if close else ""
+    return out
 
 
 def main(argv=None):
@@ -521,13 +834,19 @@ def main(argv=None):
         print(f"error: {e}", file=sys.stderr)
         return 2
     runs_dir = Path(args.runs_dir).resolve()
-    missing = {r.script for r in runs if not (Path(args.algorithms_dir) / f"{r.script}.py").exists()}
+    missing = missing_scripts(runs, args.algorithms_dir)
     if args.dry_run:
-        dry_run(runs, runs_dir, missing)
+        queue = squeue() if args.backend == "slurm" else None
+        queued = queued_cells(runs, runs_dir, queue) if queue else {}
+        dry_run(runs, runs_dir, set(missing), refused=refusals(runs, runs_dir), queued=queued)
+        if args.backend != "local":
+            print(slurm_plan(args, sum(state(runs_dir / r.name)[0] != "done" and r.script not in missing
+                                       and r.name not in queued for r in runs), runs_dir))
         return 0
     if missing and not args.skip_missing:
-        print(f"error: scripts not found in {args.algorithms_dir}: {', '.join(sorted(missing))} "
-              f"(--skip-missing leaves their runs out)", file=sys.stderr)
+        print(f"error: scripts not found in {args.algorithms_dir}: "
+              f"{', '.join(name + hint for name, hint in missing.items())} (--skip-missing leaves their runs out)",
+              file=sys.stderr)
         return 2
     runs = [r for r in runs if r.script not in missing]
     try:
@@ -539,6 +858,11 @@ def main(argv=None):
     if args.workers < 1:
         print(f"error: --workers must be >= 1, got {args.workers}", file=sys.stderr)
         return 2
+    if args.backend == "slurm":
+        problems = check_slurm(args)
+        if problems:
+            print(f"error: {'; '.join(problems)}", file=sys.stderr)
+            return 2
     try:
         if args.backend == "local":
             threads = args.threads or max(1, (os.cpu_count() or 1) // args.workers)
