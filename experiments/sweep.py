@@ -24,6 +24,7 @@ import shutil
 import signal
 import subprocess
 import sys
+import tempfile
 import time
 import tomllib
 from collections import defaultdict
@@ -455,8 +456,8 @@ class Job:
             pass
         self._proc, log = launch(self.run, self.cell_dir, self.algorithms_dir, self.threads, ignore=STOP_SIGNALS)
         with log:
-            rc = self._watch()
-        if self._stop and rc != 0:
+            rc, requeue = self._watch()
+        if requeue and rc != 0:
             self.requeue()
         if rc != 0:
             error = log_error(self.cell_dir)
@@ -466,18 +467,22 @@ class Job:
 
     def _watch(self):
         """Poll the run (a blocking wait() would hold Popen's lock against the signal handler's); on a stop signal
-        Ctrl-C it once, and kill it `grace` seconds later (its last periodic checkpoint stays)."""
-        deadline = None
+        Ctrl-C it once, and kill it `grace` seconds later (its last periodic checkpoint stays). Returns (its exit
+        status, whether to requeue the job)."""
+        deadline, requeue = None, False
         while (rc := self._proc.poll()) is None:
             if self._stop and deadline is None:
-                print(f"sweep: job got {signal.Signals(self._stop[0]).name}: stopping the run for a checkpoint",
-                      file=sys.stderr, flush=True)
                 self._proc.send_signal(signal.SIGINT)
                 deadline = time.time() + self.grace
+                # SIGTERM is pre-emption when the job still runs (scancel's makes it COMPLETING): requeue only then
+                requeue = self._stop[0] != signal.SIGTERM or job_state() == "RUNNING"
+                print(f"sweep: job got {signal.Signals(self._stop[0]).name}"
+                      f"{'' if requeue else ' (cancelled)'}: stopping the run for a checkpoint", file=sys.stderr,
+                      flush=True)
             elif deadline is not None and time.time() > deadline:
                 self._proc.kill()
             time.sleep(0.1)
-        return rc
+        return rc, requeue
 
     def requeue(self):
         """Requeue this job (its cell resumes from the checkpoint) and exit without a result: a SystemExit, which
@@ -500,6 +505,12 @@ class Job:
 
         return submitit.helpers.DelayedSubmission(Job(self.run, self.cell_dir, self.algorithms_dir, self.threads,
                                                       self.grace, self.max_requeues))
+
+
+def job_state():
+    """This Slurm job's state (RUNNING, COMPLETING, ...) from scontrol, or None."""
+    out = slurm_command(["scontrol", "show", "job", "-o", os.environ.get("SLURM_JOB_ID", "")])
+    return next((w.split("=", 1)[1] for w in (out or "").split() if w.startswith("JobState=")), None)
 
 
 def gpus(args):
@@ -695,18 +706,28 @@ def run_submitit(runs, runs_dir, algorithms_dir, args, cluster):
     if not todo:
         return 0
     folder = runs_dir / "submitit"
+    made = [d for d in (runs_dir, folder) if not d.exists()]
     before = set(folder.rglob("*")) if folder.exists() else set()
-    executor = submitit.AutoExecutor(folder=folder / "%j", cluster=cluster)
+    # the jobs requeue themselves (Job.requeue); submitit's count only matters before a job has started its run
+    executor = submitit.AutoExecutor(folder=folder / "%j", cluster=cluster, slurm_max_num_timeout=args.max_requeues)
     executor.update_parameters(**slurm_parameters(args))
+    stderr = os.dup(2)
     try:
-        with executor.batch():
-            submitted = [executor.submit(job) for job in todo]
+        with tempfile.TemporaryFile() as quiet:  # sbatch's own error line: ours below says it once
+            os.dup2(quiet.fileno(), 2)
+            with executor.batch():
+                submitted = [executor.submit(job) for job in todo]
     except Exception as e:  # noqa: BLE001 - sbatch refused: one line, and nothing of the attempt left behind
+        os.dup2(stderr, 2)
         for path in sorted(set(folder.rglob("*")) - before, key=lambda p: len(p.parts), reverse=True):
             path.rmdir() if path.is_dir() else path.unlink()
-        if not before and folder.exists() and not any(folder.iterdir()):
-            folder.rmdir()
+        for d in reversed(made):
+            if d.exists() and not any(d.iterdir()):
+                d.rmdir()
         raise ValueError(f"sbatch refused the jobs: {error_line(e)}") from None
+    finally:
+        os.dup2(stderr, 2)
+        os.close(stderr)
     for job, sub in zip(todo, submitted):  # a rerun leaves the cells of queued or running jobs alone
         job.cell_dir.mkdir(parents=True, exist_ok=True)
         (job.cell_dir / "slurm.json").write_text(json.dumps(dict(job_id=sub.job_id, submitted=time.time())))
@@ -839,6 +860,10 @@ def main(argv=None):
         queue = squeue() if args.backend == "slurm" else None
         queued = queued_cells(runs, runs_dir, queue) if queue else {}
         dry_run(runs, runs_dir, set(missing), refused=refusals(runs, runs_dir), queued=queued)
+        if args.backend == "slurm":
+            problems = check_slurm(args)
+            if problems:
+                print(f"slurm: a real run refuses this request: {'; '.join(problems)}")
         if args.backend != "local":
             print(slurm_plan(args, sum(state(runs_dir / r.name)[0] != "done" and r.script not in missing
                                        and r.name not in queued for r in runs), runs_dir))

@@ -4,6 +4,7 @@
 #
 #   experiments/slurm/local.sh up                # install (apt) if needed, write the config, start munge + Slurm
 #   experiments/slurm/local.sh up --user-signal  # the same with SlurmctldParameters=preempt_send_user_signal
+#   experiments/slurm/local.sh user-signal on|off  # preempt_send_user_signal in the running Slurm (reconfigure)
 #   experiments/slurm/local.sh status            # sinfo and squeue
 #   experiments/slurm/local.sh down              # stop the daemons (by their pid files)
 #
@@ -43,8 +44,9 @@ install() {
         || die "apt-get install failed"
 }
 
-write_conf() {  # $1: extra SlurmctldParameters ("" or preempt_send_user_signal)
-    local host cpus mem
+write_conf() {  # $1: "yes" for preempt_send_user_signal (the line is written commented out otherwise)
+    local host cpus mem comment="#"
+    [ -n "$1" ] && comment=""
     host=$(hostname -s)
     cpus=$(nproc)
     mem=$(slurmd -C | sed -n 's/.*RealMemory=\([0-9]*\).*/\1/p')
@@ -85,7 +87,7 @@ ReturnToService=2
 JobRequeue=1
 PreemptType=preempt/partition_prio
 PreemptMode=REQUEUE
-${1:+SlurmctldParameters=$1}
+${comment}SlurmctldParameters=preempt_send_user_signal
 NodeName=$host NodeAddr=127.0.0.1 CPUs=$cpus RealMemory=$mem State=UNKNOWN
 PartitionName=debug Nodes=$host Default=YES MaxTime=INFINITE State=UP PriorityTier=1 GraceTime=$GRACE
 PartitionName=high Nodes=$host MaxTime=INFINITE State=UP PriorityTier=10 PreemptMode=OFF
@@ -102,7 +104,7 @@ start_munge() {
 
 up() {
     local params=""
-    [ "${1:-}" = "--user-signal" ] && params=preempt_send_user_signal
+    [ "${1:-}" = "--user-signal" ] && params=yes
     [ "$(id -u)" = 0 ] || die "run as root (it installs packages and starts daemons)"
     install
     stop_pid /run/slurmd.pid
@@ -113,7 +115,7 @@ up() {
     slurmd
     for _ in $(seq 100); do
         state=$(sinfo -h -N -o %t 2>/dev/null | head -1)
-        case "$state" in idle|mix|alloc) echo "local.sh: Slurm up: node $(hostname -s) $state, partitions debug (default), high${params:+, $params}" >&2; return 0 ;; esac
+        case "$state" in idle|mix|alloc) echo "local.sh: Slurm up: node $(hostname -s) $state, partitions debug (default), high${params:+, preempt_send_user_signal}" >&2; return 0 ;; esac
         sleep 0.2
     done
     die "the node did not come up (sinfo: ${state:-nothing}); logs in $LOGS"
@@ -125,8 +127,20 @@ down() {
     echo "local.sh: Slurm stopped (munge left running)" >&2
 }
 
+user_signal() {  # on | off: pre-emption sends the job's --signal (USR2) instead of SIGTERM, or not
+    grep -qF "$MARK" "$CONF" 2>/dev/null || die "no $CONF written by this script: run $0 up first"
+    case "$1" in
+        on) sed -i 's/^#SlurmctldParameters=/SlurmctldParameters=/' "$CONF" ;;
+        off) sed -i 's/^SlurmctldParameters=/#SlurmctldParameters=/' "$CONF" ;;
+        *) die "user-signal on|off" ;;
+    esac
+    scontrol reconfigure
+    echo "local.sh: $(scontrol show config | grep -i '^SlurmctldParameters' | tr -s ' ')" >&2
+}
+
 case "${1:-}" in
     up) shift; up "$@" ;;
+    user-signal) user_signal "${2:-}" ;;
     down) down ;;
     status) sinfo; squeue ;;
     *) echo "usage: $0 up [--user-signal] | status | down" >&2; exit 2 ;;
