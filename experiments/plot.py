@@ -33,6 +33,32 @@ import numpy as np
 DEFAULT_SETS = ("default", "paper")
 SC_SCRIPTS = ("sf_sc", "dqn_sf_sc")  # the K sweep's SF+SC scripts; their base SF scripts count as K = 0
 SF_SCRIPTS = {"sf": "sf_sc", "dqn_sf": "dqn_sf_sc"}
+PAPER_NAMES = {  # the paper's name of each script (README's table); figures and tables show these
+    "td3": "TD3", "td3_sc": "TD3 + SC", "sf": "SF", "sf_sc": "SF + SC", "td3_ewc": "TD3 + EWC", "sf_ewc": "SF + EWC",
+    "td3_plast": "TD3 + P-last", "td3_cbp": "TD3 + CBP", "ppo": "PPO", "sf_sc_xattn": "SF + SC (cross-attention)",
+    "dqn": "DQN", "dqn_sc": "DQN + SC", "dqn_sf": "SF", "dqn_sf_sc": "SF + SC", "dqn_ewc": "DQN + EWC",
+    "dqn_sf_ewc": "SF + EWC", "dqn_plast": "DQN + P-last", "dqn_cbp": "DQN + CBP",
+    "dqn_sf_sc_xattn": "SF + SC (cross-attention)"}
+PANEL = 5  # methods per panel of a curves figure beyond which it is split into panels (each with SF + SC)
+CI_NOTE = "mean over seeds, band: 95 % percentile bootstrap CI"
+BAR_NOTE = "bars: mean over seeds, 95 % percentile bootstrap CI; dots: seeds"
+
+
+def label(method):
+    """The paper's name of a method ("sf_sc [k3]" -> "SF + SC [k3]")."""
+    script, _, rest = method.partition(" ")
+    return f"{PAPER_NAMES.get(script, script)}{' ' + rest if rest else ''}"
+
+
+def colors(n):
+    """n distinct colours (tab10, tab20 beyond 10, evenly spaced hues beyond 20)."""
+    import matplotlib
+
+    if n <= 10:
+        return [matplotlib.colormaps["tab10"](i) for i in range(n)]
+    if n <= 20:
+        return [matplotlib.colormaps["tab20"](i) for i in range(n)]
+    return [matplotlib.colormaps["hsv"](i / n) for i in range(n)]
 
 
 # Statistics ------------------------------------------------------------------------------------------------------
@@ -53,6 +79,8 @@ def ci(values, confidence=0.95, n_resamples=10_000, seed=0):
 def fmt_ci(values, digits=1):
     if not len(values):
         return "-"
+    if len(values) == 1:  # no interval from one seed
+        return f"{float(values[0]):.{digits}f} (1 seed)"
     mean, low, high = (float(v) for v in ci(values))
     big = max(abs(mean), abs(low), abs(high))
     if big >= 1e5:
@@ -81,7 +109,8 @@ def load_runs(runs_dir):
         manifest = json.loads(manifest_path.read_text()) if manifest_path.exists() else {}
         script = manifest.get("script", args.get("exp_name", run_dir.name.split("__")[1]))
         flag_set = manifest.get("flag_set", "default")
-        runs.append(dict(dir=run_dir, name=run_dir.parent.name, summary=summary, args=args, script=script,
+        name = manifest.get("name", run_dir.parent.name) if manifest else run_dir.name  # the cell, else the run
+        runs.append(dict(dir=run_dir, name=name, summary=summary, args=args, script=script,
                          flag_set=flag_set, env_id=args.get("env_id", "?"), drift=args.get("drift", "?"),
                          severity=args.get("severity", "?"), seed=args.get("seed")))
     return name_methods(runs)
@@ -230,26 +259,39 @@ def title(key):
     return f"{env_id}, drift {drift}, {severity}"
 
 
-def plot_curves(ax, data, ylabel):
-    for i, (label, d) in enumerate(data.items()):
-        color = f"C{i % 10}"
+def plot_curves(ax, data, ylabel, palette=None, names=label):
+    palette = palette or dict(zip(data, colors(len(data))))
+    for name, d in data.items():
         seeds = len(d["seeds"]) if isinstance(d["seeds"], list) else d["seeds"]
-        ax.plot(d["x"], d["mean"], color=color, label=f"{label} ({seeds})", linestyle="-" if i < 10 else "--")
-        ax.fill_between(d["x"], d["low"], d["high"], color=color, alpha=0.2, linewidth=0)
+        ax.plot(d["x"], d["mean"], color=palette[name], label=f"{names(name)} ({seeds} seeds)")
+        ax.fill_between(d["x"], d["low"], d["high"], color=palette[name], alpha=0.2, linewidth=0)
     ax.set_xlabel("env steps")
     ax.set_ylabel(ylabel)
-    ax.legend(fontsize=7, ncol=2 if len(data) > 6 else 1)
+    ax.legend(fontsize=7, title=CI_NOTE, title_fontsize=6)
+
+
+def panels(methods):
+    """The curves figure's panels: all methods in one up to PANEL, else groups of PANEL-1 in order, each panel with
+    the paper's method (SF + SC) drawn too as the reference."""
+    methods = list(methods)
+    if len(methods) <= PANEL:
+        return [methods]
+    ref = next((m for m in methods if m in SC_SCRIPTS), None)
+    rest = [m for m in methods if m != ref]
+    size = PANEL - (ref is not None)
+    return [([ref] if ref else []) + rest[i:i + size] for i in range(0, len(rest), size)]
 
 
 def plot_bars(ax, data, ylabel):
     labels = list(data)
     means = [data[m]["mean"] for m in labels]
     err = [[data[m]["mean"] - data[m]["low"] for m in labels], [data[m]["high"] - data[m]["mean"] for m in labels]]
-    ax.bar(range(len(labels)), means, yerr=err, capsize=3, color=[f"C{i % 10}" for i in range(len(labels))])
+    ax.bar(range(len(labels)), means, yerr=err, capsize=3, color=colors(len(labels)))
     for i, m in enumerate(labels):
         ax.scatter([i] * len(data[m]["values"]), data[m]["values"], color="k", s=6, zorder=3)
-    ax.set_xticks(range(len(labels)), labels, rotation=30, ha="right", fontsize=7)
+    ax.set_xticks(range(len(labels)), [label(m) for m in labels], rotation=30, ha="right", fontsize=7)
     ax.set_ylabel(ylabel)
+    ax.text(0.01, 0.99, BAR_NOTE, transform=ax.transAxes, fontsize=6, va="top")
 
 
 def save(fig, path):
@@ -273,9 +315,11 @@ def make_figures(runs, out):
     for key, methods in exps.items():
         name = exp_name(key)
         data = curves(methods)
-        fig, ax = plt.subplots(figsize=(6, 4) if len(data) <= 6 else (8, 5))
-        plot_curves(ax, data, "evaluation return")
-        ax.set_title(title(key))
+        groups, palette = panels(data), dict(zip(data, colors(len(data))))
+        fig, axes = plt.subplots(1, len(groups), figsize=(6 * len(groups), 4), squeeze=False, sharey=True)
+        for ax, group in zip(axes[0], groups):
+            plot_curves(ax, {m: data[m] for m in group}, "evaluation return", palette)
+            ax.set_title(title(key))
         save(fig, out / f"curves_{name}.png")
         figures[f"curves_{name}.png"] = data
 
@@ -289,24 +333,33 @@ def make_figures(runs, out):
         if key[0] == "fourrooms":
             data = {}
             for method, rs in methods.items():
+                raw = [r["summary"].get("steps_to_threshold_length") for r in rs]
                 segs = [segment_steps(r) for r in rs]
-                segs = [s for s in segs if s]
+                raw, segs = [a for a, s in zip(raw, segs) if s], [s for s in segs if s]
                 if segs:
                     n = min(map(len, segs))
                     mean, low, high = ci(np.array([s[:n] for s in segs], dtype=float))
                     data[method] = dict(mean=mean.tolist(), low=np.asarray(low).tolist(),
-                                        high=np.asarray(high).tolist(), seeds=len(segs))
+                                        high=np.asarray(high).tolist(), seeds=len(segs),
+                                        unsolved=[sum(a[j] is None for a in raw) for j in range(n)])
             if data:
                 fig, ax = plt.subplots(figsize=(7, 4))
                 width = 0.8 / len(data)
-                for i, (method, d) in enumerate(data.items()):
+                for (method, d), color in zip(data.items(), colors(len(data))):
+                    i = list(data).index(method)
                     xs = np.arange(len(d["mean"])) + i * width
                     err = [np.subtract(d["mean"], d["low"]), np.subtract(d["high"], d["mean"])]
-                    ax.bar(xs, d["mean"], width, yerr=err, capsize=2, label=method, color=f"C{i % 10}")
+                    bars = ax.bar(xs, d["mean"], width, yerr=err, capsize=2, label=label(method), color=color)
+                    for bar, x, unsolved in zip(bars, xs, d["unsolved"]):
+                        if unsolved:  # a seed that never got there counts the whole segment: say so on the bar
+                            bar.set_hatch("//")
+                            ax.text(x, bar.get_height(), f"{unsolved}/{d['seeds']}\nnever", ha="center",
+                                    va="bottom", fontsize=5)
                 n = max(len(d["mean"]) for d in data.values())
                 ax.set_xticks(np.arange(n) + 0.4 - width / 2, [f"segment {s + 1}" for s in range(n)])
                 ax.set_ylabel("env steps to a good policy")
-                ax.legend(fontsize=7)
+                ax.legend(fontsize=7, title="mean, 95 % bootstrap CI; hatched: k/n seeds never got there "
+                          "(counted as the whole segment)", title_fontsize=5)
                 ax.set_title(title(key))
                 save(fig, out / f"steps_{name}.png")
                 figures[f"steps_{name}.png"] = data
@@ -326,7 +379,7 @@ def make_figures(runs, out):
                         yerr=[[d["mean"] - d["low"] for d in data.values()],
                               [d["high"] - d["mean"] for d in data.values()]], marker="o", capsize=3)
             ax.set_xticks(ks)
-            ax.set_xlabel("K, consolidation variables (0: SF)")
+            ax.set_xlabel("K, consolidation variables (0: SF); mean, 95 % bootstrap CI")
             ax.set_ylabel("AUC of the evaluation return")
             ax.set_title(title(key))
             save(fig, out / f"k_sweep_{name}.png")
@@ -344,8 +397,9 @@ def make_figures(runs, out):
         if data:
             fig, axes = plt.subplots(1, len(data), figsize=(6 * len(data), 4), squeeze=False)
             for ax, (method, d) in zip(axes[0], data.items()):
-                plot_curves(ax, {k: {**v, "seeds": v["seeds"]} for k, v in d.items()}, "attention probability")
-                ax.set_title(f"{method}: {title(key)}")
+                plot_curves(ax, {k: {**v, "seeds": v["seeds"]} for k, v in d.items()}, "attention probability",
+                            names=str)
+                ax.set_title(f"{label(method)}: {title(key)}")
             save(fig, out / f"attention_{name}.png")
             figures[f"attention_{name}.png"] = data
 
@@ -357,14 +411,14 @@ def make_figures(runs, out):
                                                                       lambda r: r["summary"].get("auc"))[method])
         if data:
             fig, ax = plt.subplots(figsize=(6, 4))
-            for i, (method, d) in enumerate(data.items()):
+            for (method, d), color in zip(data.items(), colors(len(data))):
                 ax.errorbar([d["params"]], [d["mean"]], yerr=[[d["mean"] - d["low"]], [d["high"] - d["mean"]]],
                             marker="*" if "sf_sc" in method else "o", markersize=10 if "sf_sc" in method else 6,
-                            capsize=3, color=f"C{i % 10}", label=method, linestyle="none")
+                            capsize=3, color=color, label=label(method), linestyle="none")
             ax.set_xscale("log")
             ax.set_xlabel("parameters")
             ax.set_ylabel("AUC of the evaluation return")
-            ax.legend(fontsize=7)
+            ax.legend(fontsize=7, title="mean over seeds, 95 % percentile bootstrap CI", title_fontsize=6)
             ax.set_title(title(key))
             save(fig, out / f"capacity_{name}.png")
             figures[f"capacity_{name}.png"] = data
@@ -388,7 +442,8 @@ def make_figures(runs, out):
 
 def tables(exps, runs):
     """One markdown table per experiment: method, seeds, final return, AUC, steps to a good policy, SPS."""
-    lines = ["# Results", "", "Each value: mean over seeds [95 % percentile bootstrap CI]. Steps to a good policy "
+    lines = ["# Results", "", "Each value: mean over seeds [95 % percentile bootstrap CI] (one seed: no interval). "
+             "Steps to a good policy "
              "(four rooms): the sum over task segments of the env steps to the first evaluation with mean episode "
              "length below the threshold (a segment that never got there counts its whole length).", ""]
     unfinished = [r for r in runs if r["summary"].get("status") != "ok"]
@@ -403,7 +458,7 @@ def tables(exps, runs):
             def col(f, digits=1):
                 return fmt_ci([v for v in map(f, rs) if v is not None], digits)
 
-            lines.append(f"| {method} | {len(rs)} | {col(lambda r: r['summary'].get('final_eval_return'))} | "
+            lines.append(f"| {label(method)} | {len(rs)} | {col(lambda r: r['summary'].get('final_eval_return'))} | "
                          f"{col(lambda r: r['summary'].get('auc'))} | {col(steps_to_good, 0)} | "
                          f"{col(lambda r: r['summary'].get('sps'))} |")
         lines.append("")

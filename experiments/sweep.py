@@ -639,7 +639,7 @@ def result_error(sub):
         return ""
 
 
-def wait_slurm(todo, submitted, interval=10.0):
+def wait_slurm(todo, submitted, interval=5.0):
     """Wait until every job has left Slurm's queue (squeue, not sacct: clusters without accounting); a job is ok when
     its cell is done. A requeued job stays in the queue, so it is not failed; one cancelled while pending has no
     result file and fails with that reason. Returns the number of failed jobs."""
@@ -658,7 +658,7 @@ def wait_slurm(todo, submitted, interval=10.0):
             misses[job_id] = misses.get(job_id, 0) + 1
             if misses[job_id] < 2:  # out of the queue twice in a row: a requeue never shows so
                 continue
-            del left[job_id]
+            del left[job_id], misses[job_id]
             if state(job.cell_dir)[0] == "done":
                 ok += 1
                 continue
@@ -673,7 +673,7 @@ def wait_slurm(todo, submitted, interval=10.0):
                   f"{fmt_time(time.time() - start)}", file=sys.stderr, flush=True)
             last = time.time()
         if left:
-            time.sleep(min(interval, 2.0) if len(misses) else interval)
+            time.sleep(1.0 if misses else interval)
     return failed
 
 

@@ -390,8 +390,8 @@ def test_plot_writes_every_figure_with_the_right_curves_and_seeds(tmp_path, monk
     assert figures["throughput_cheetah.png"]["td3"]["values"] == [100.0, 200.0]
     assert figures[f"samples_{exp}.png"]["ppo"]["values"] == [200, 200]
     table = (tmp_path / "out" / "results.md").read_text()
-    assert "| td3 | 2 | 3.0 [2.0, 4.0] | 350.0 [200.0, 500.0] | - | 150.0 [100.0, 200.0] |" in table
-    assert "| dqn_sf | 2 | 1.0 [1.0, 1.0] | 50.0 [50.0, 50.0] | 115 [80, 150] |" in table
+    assert "| TD3 | 2 | 3.0 [2.0, 4.0] | 350.0 [200.0, 500.0] | - | 150.0 [100.0, 200.0] |" in table
+    assert "| SF | 2 | 1.0 [1.0, 1.0] | 50.0 [50.0, 50.0] | 115 [80, 150] |" in table
     assert "Left out, not finished: 1 runs" in table and "## fourrooms, drift periodic, severe" in table
     assert json.loads((tmp_path / "out" / "figures.json").read_text())[f"auc_{exp}.png"]["td3"]["mean"] == 350.0
 
@@ -615,7 +615,7 @@ def test_real_tiny_sweep_of_td3_and_its_figures(tmp_path):
     assert plot.main([str(runs_dir), "--out", str(out)]) == 0  # in this process: no second start-up
     figures = json.loads((out / "figures.json").read_text())
     assert figures["curves_cheetah__periodic__severe.png"]["td3"]["seeds"] == [1, 2]
-    assert "| td3 | 2 |" in (out / "results.md").read_text()
+    assert "| TD3 | 2 |" in (out / "results.md").read_text()
     assert (out / "curves_cheetah__periodic__severe.png").exists()
     # the saved live parameters (actor and two critics) at hidden 32 on cheetah (17 observations, 6 actions)
     actor = (17 * 32 + 32) + (32 * 32 + 32) + (32 * 6 + 6)

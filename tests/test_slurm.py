@@ -214,13 +214,17 @@ class Releaser:
         self.thread = threading.Thread(target=self.loop, daemon=True)
 
     def loop(self):
+        seen = {}
         while not self.stopped.wait(0.3):
             out = subprocess.run(["squeue", "--me", "-h", "-r", "-n", self.name, "-o", "%i|%r"], capture_output=True,
                                  text=True).stdout
             for line in out.splitlines():
                 job, _, reason = line.partition("|")
-                if reason == "BeginTime":
+                if reason != "BeginTime":
+                    seen.pop(job, None)
+                elif time.time() - seen.setdefault(job, time.time()) > 2:  # the old attempt's step cleaned up first
                     subprocess.run(["scontrol", "update", f"JobId={job}", "StartTime=now"], capture_output=True)
+                    seen.pop(job)
                     self.released += 1
 
     def __enter__(self):
@@ -279,16 +283,18 @@ def test_slurm_grid_to_ok_and_reruns_skip_queued_running_and_finished_cells(step
 @slurm
 @pytest.mark.slurm
 @pytest.mark.slow
-def test_slurm_time_limit_requeues_resume_to_ok_past_submitits_three_time_outs(stepper, tmp_path):
-    """--time 1 with the signal 58 s before it: each job slot ends within seconds; the run needs several."""
+def test_slurm_time_limit_requeue_resumes_to_ok(stepper, tmp_path):
+    """--time 1 with the signal 58 s before the limit: Slurm checks time limits about every 30 s, so the signal
+    comes 2 to 32 s into a job slot, and a run of 35 s needs at least two slots (submitit's count of time-outs:
+    test_a_signalled_job_checkpoints_its_run_and_requeues_itself_at_once)."""
     algos, env, log = stepper
     runs_dir, name = tmp_path / "runs", f"t-limit-{os.getpid()}"
-    cmd = slurm_sweep(algos, runs_dir, name, "--time", "1", "--signal-delay", "58", "--wait", total=150)
+    cmd = slurm_sweep(algos, runs_dir, name, "--time", "1", "--signal-delay", "58", "--wait", total=350)
     with Releaser(name):
         proc = subprocess.run(cmd, cwd=ROOT, env={**env, "STEP_S": "0.1"}, capture_output=True, text=True,
                               timeout=150)
     assert proc.returncode == 0 and "1 jobs ok, 0 failed" in proc.stderr, proc.stderr
-    assert_nothing_lost(log, 150, min_attempts=2)
+    assert_nothing_lost(log, 350, min_attempts=2)
 
 
 def preempt_when_running(name, log):
@@ -333,7 +339,7 @@ def test_slurm_scancel_running_and_pending_then_a_rerun_resumes(stepper, tmp_pat
     rerun resumes the one that had run from its checkpoint and runs the other."""
     algos, env, log = stepper
     runs_dir, name = tmp_path / "runs", f"t-cancel-{os.getpid()}"
-    cmd = slurm_sweep(algos, runs_dir, name, "--array-parallelism", "1", "--wait", seeds=("1", "2"), total=200)
+    cmd = slurm_sweep(algos, runs_dir, name, "--array-parallelism", "1", "--wait", seeds=("1", "2"), total=100)
     with Releaser(name):
         proc = subprocess.Popen(cmd, cwd=ROOT, env=env, stderr=subprocess.PIPE, text=True)
         wait_until(lambda: attempts(log, 1), 60, "start of the first run")
@@ -345,5 +351,5 @@ def test_slurm_scancel_running_and_pending_then_a_rerun_resumes(stepper, tmp_pat
         assert attempts(log, 1)[0][2] == "interrupted" and not attempts(log, 2)
         again = subprocess.run(cmd, cwd=ROOT, env=env, capture_output=True, text=True, timeout=90)
     assert again.returncode == 0 and "2 jobs ok, 0 failed" in again.stderr, again.stderr
-    assert_nothing_lost(log, 200, seed=1)
-    assert attempts(log, 2) == [(0, 200, "ok")]
+    assert_nothing_lost(log, 100, seed=1)
+    assert attempts(log, 2) == [(0, 100, "ok")]
