@@ -129,6 +129,83 @@ def test_cell_states_on_hand_made_run_folders(tmp_path):
         sweep.prepare(other, cell)
 
 
+def test_a_resume_passes_the_flags_a_checkpoint_does_not_restore(tmp_path):
+    run = sweep.Run("td3", "cheetah", "periodic", "severe", "quiet", ("--hidden-dim", "32", "--no-progress"), 1)
+    cell = tmp_path / run.name
+    fake_run_folder(cell, 100, "interrupted", checkpoint=True)
+    cmd, what = sweep.command(run, cell, "algos", python="py")
+    assert what == "resume" and cmd[2] == "--resume" and cmd[4:] == ["--no-progress"]  # not --hidden-dim again
+
+
+def test_a_cell_runs_in_one_sweep_or_job_at_a_time(tmp_path):
+    import fcntl
+
+    run = sweep.Run("td3", "cheetah", "periodic", "severe", "default", (), 1)
+    cell = tmp_path / run.name
+    cell.mkdir()
+    with open(cell / "log.txt", "a") as held:  # what a running sweep or job holds
+        fcntl.flock(held, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        with pytest.raises(sweep.CellBusy, match="being run by another sweep or job"):
+            sweep.launch(run, cell, tmp_path / "no_algos")
+    assert not (cell / "sweep.json").exists()  # refused before any change to the cell
+
+
+def test_slurm_requests_are_checked_against_the_partitions_nodes():
+    sinfo = "debug*|2|21694|(null)|infinite\ngpu|64|512000|gpu:a100:4(S:0-1)|2-00:00:00\ngpu|32|256000|gpu:2|2-00:00:00\n"
+    args = sweep.parse_args(["--backend", "slurm"])  # the defaults: 1 GPU, 8 CPUs, 32 GB, 2880 min
+    assert sweep.resource_problems(args, sinfo) == [
+        "--cpus-per-task 8: the largest node of partition debug has 2 CPUs",
+        "--mem-gb 32: the largest node of partition debug has 21694 MB",
+        "--gpus 1: no node of partition debug has a GPU (--gpus 0 on CPU nodes)"]
+    assert sweep.resource_problems(sweep.parse_args(["--partition", "gpu"]), sinfo) == []
+    assert sweep.resource_problems(sweep.parse_args(["--partition", "gpu", "--gpus", "5", "--time", "2881"]),
+                                   sinfo) == ["--gpus 5: the nodes of partition gpu have 4 GPUs",
+                                              "--time 2881: partition gpu allows at most 2880 minutes"]
+    assert sweep.resource_problems(sweep.parse_args(["--partition", "cpu"]), sinfo) == [
+        "no partition 'cpu' (sinfo lists debug, gpu)"]
+    assert sweep.parse_minutes("1-02:03:00") == 1560 + 3 and sweep.parse_minutes("30:00") == 30
+
+
+def test_error_lines_of_a_failed_job_and_of_a_scripts_log(tmp_path):
+    trace = ("submitit.core.utils.FailedJobError: Job (task=0) failed during processing with trace:\n"
+             "----------------------\nTraceback (most recent call last):\n  File \"sweep.py\", line 9\n"
+             "RuntimeError: td3__x exited with status 1; log in /r/log.txt\n\n"
+             "You can check full logs with 'job.stderr(0)' and 'job.stdout(0)'or at paths:\n"
+             "  - /r/submitit/11/11_0_log.err\n  - /r/submitit/11/11_0_log.out\n")
+    assert sweep.error_line(trace) == "RuntimeError: td3__x exited with status 1; log in /r/log.txt"
+    assert sweep.error_line("sbatch: error: Batch job submission failed\n") == (
+        "sbatch: error: Batch job submission failed")
+    (tmp_path / "log.txt").write_text("# 2026 new: a\nValueError: old attempt\n# 2026 resume: b\nstep 10\n"
+                                      "Traceback (most recent call last):\n  x\nKeyError: 'loop'\nsweep: done\n")
+    assert sweep.log_error(tmp_path) == "KeyError: 'loop'"  # this attempt's, not the one before
+    (tmp_path / "log.txt").write_text("# 2026 new: a\nValueError: old attempt\n# 2026 resume: b\nstep 10\n")
+    assert sweep.log_error(tmp_path) == ""
+
+
+def test_sweep_messages_a_new_user_meets(tmp_path, capsys):
+    base = ["--env-ids", "cheetah", "--seeds", "1", "2", "--runs-dir", str(tmp_path)]
+    assert sweep.main(["--scripts", "td3x", *base]) == 2
+    assert "td3x (did you mean td3" in capsys.readouterr().err
+    runs = sweep.expand(dict(scripts=["td3"], env_ids=["cheetah"], seeds=[1, 2]))
+    for r in runs:
+        fake_run_folder(tmp_path / r.name, 1, "ok")
+    assert sweep.main(["--scripts", "td3", *base]) == 0
+    assert "sweep: 2 runs, all done" in capsys.readouterr().err
+    other = tmp_path / "td3__cheetah__periodic__severe__default__s2" / "sweep.json"
+    other.write_text(json.dumps({"flags": ["--hidden-dim", "64"]}))
+    assert sweep.main(["--scripts", "td3", *base, "--dry-run", "--backend", "submitit-local", "--cpus-per-task",
+                       "2", "--time", "60", "--gpus", "0", "--mem-gb", "4", "--job-name", "demo"]) == 0
+    out = capsys.readouterr().out
+    assert "REFUSED" in out and "was run with flags" in out and "a real run exits 2" in out  # not "done"
+    assert (f"slurm: 1 array job of 0 tasks (at most 64 at once), partition the default partition, --time 60 min, "
+            f"0 GPUs, 2 CPUs, 4 GB a task, job name demo") in out and str(tmp_path / "submitit") in out
+    p = sweep.Progress({runs[0]: 100, runs[1]: 100}, skipped=0, workers=2)
+    p.launched(runs[0], p.start)
+    p.launched(runs[1], p.start)
+    p.finished(runs[0], ok=True, now=p.start + 10)
+    assert p.line(running=1, now=p.start + 30).endswith("ETA unknown (the running runs are past their script's pace)")
+
+
 def paper_totals(name, runs_dir):
     runs = sweep.load_grid(PAPER / f"{name}.toml")
     with open(os.devnull, "w") as null:
@@ -396,6 +473,31 @@ def test_plot_writes_every_figure_with_the_right_curves_and_seeds(tmp_path, monk
     assert json.loads((tmp_path / "out" / "figures.json").read_text())[f"auc_{exp}.png"]["td3"]["mean"] == 350.0
 
 
+def test_figures_name_the_papers_methods_and_keep_them_apart(tmp_path):
+    assert [plot.label(m) for m in ("td3_sc", "sf_sc [k3]", "dqn_sf", "mine")] == ["TD3 + SC", "SF + SC [k3]", "SF",
+                                                                                "mine"]
+    assert len(set(plot.colors(11))) == 11 and len(set(plot.colors(25))) == 25
+    methods = ["td3", "td3_sc", "td3_ewc", "td3_plast", "td3_cbp", "sf", "sf_sc", "sf_ewc", "sf_sc_xattn", "ppo", "x"]
+    groups = plot.panels(methods)  # 11 curves: panels of 5, the paper's method in each
+    assert all(len(g) <= plot.PANEL and g[0] == "sf_sc" for g in groups)
+    assert sorted({m for g in groups for m in g}) == sorted(methods) and len(groups) == 3
+    assert plot.panels(methods[:5]) == [methods[:5]]
+    assert plot.fmt_ci([2.8]) == "2.8 (1 seed)" and plot.fmt_ci([1.0, 2.0]) == "1.5 [1.0, 2.0]"
+    runs_dir = tmp_path / "runs"
+    for seed, never in ((1, True), (2, False), (3, True)):  # four rooms: segment 2 never solved by seeds 1 and 3
+        fake_cell(runs_dir, "dqn_sf", "fourrooms", seed, [0.0, 1.0], args={"steps_per_task": 100},
+                  extra={"steps_to_threshold_length": [50, None if never else 30]})
+    plain = tmp_path / "plain" / "cheetah__td3__1__99"  # a run outside a sweep, failed
+    plain.mkdir(parents=True)
+    (plain / "summary.json").write_text(json.dumps(dict(status="failed", args={"env_id": "cheetah"})))
+    runs = plot.load_runs(runs_dir) + plot.load_runs(tmp_path / "plain")
+    figures = plot.make_figures(runs, tmp_path / "out")
+    steps = figures["steps_fourrooms__periodic__severe.png"]["dqn_sf"]
+    assert steps["unsolved"] == [0, 2] and steps["mean"] == [50.0, (100 + 30 + 100) / 3]
+    table = (tmp_path / "out" / "results.md").read_text()
+    assert "| SF | 3 |" in table and "cheetah__td3__1__99: failed" in table  # the run's folder, not "plain"
+
+
 def test_methods_carry_a_flag_set_name_only_where_they_are_variants():
     runs = [dict(script=s, flag_set=f) for s, f in (("td3", "cpu"), ("sf_sc", "cpu"), ("sf_sc", "cpu_k3"),
                                                       ("sf", "cpu"), ("sf_sc", "paper"))]
@@ -593,6 +695,23 @@ def test_ctrl_c_stops_the_sweep_and_its_runs_with_checkpoints_and_a_rerun_resume
                            text=True, timeout=60)
     assert again.returncode == 0, again.stderr
     assert sorted(c[1] for c in calls(log)) == ["--resume", "--resume", "--seed", "--seed"]
+
+
+@pytest.mark.slow
+def test_dry_run_counts_a_killed_runs_steps_from_its_real_checkpoint(tmp_path):
+    """A checkpoint pickles envs.py's objects (the drift process): sweep.py, run as a script, must import them."""
+    import envs
+
+    runs_dir = tmp_path / "runs"
+    cmd = [sys.executable, "experiments/sweep.py", "--scripts", "td3", "--env-ids", "cheetah", "--seeds", "1",
+           "--flags", "k=--total-timesteps 40000", "--runs-dir", str(runs_dir), "--dry-run"]
+    run = sweep.expand(dict(scripts=["td3"], env_ids=["cheetah"], seeds=[1], flag_sets={"k": ()}))[0]
+    d = fake_run_folder(runs_dir / run.name, 100)  # killed: no summary
+    torch.save({"loop": {"global_step": 15_000}, "drift": envs.make_drift("periodic", 0.5, 1.5, 0, period=10)},
+               d / "checkpoint.pt")
+    out = subprocess.run(cmd, cwd=ROOT, env=user_env(), capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stderr
+    assert "to run: 1 runs (0 new, 1 to resume, 0 to rerun), 25,000 env steps" in out.stdout, out.stdout
 
 
 @pytest.mark.slow
