@@ -53,7 +53,7 @@ def record(**kw):
         f.write(json.dumps(dict(seed=args["seed"], job=os.environ.get("SLURM_JOB_ID"), **kw)) + "\\n")
 save(step)
 record(begin=step)
-if os.environ.get("FAKE_FAIL"):
+if os.environ.get("FAKE_FAIL") == str(args["seed"]):
     1 / 0
 while step < args["total_timesteps"]:
     time.sleep(float(os.environ.get("STEP_S", "0.05")))
@@ -182,6 +182,43 @@ def test_a_cancelled_job_checkpoints_its_run_and_does_not_requeue(stepper, tmp_p
     assert rc != 0 and list(folder.glob("*_result.pkl")), out  # a failed job: a rerun of the sweep resumes it
 
 
+FAIL_SBATCH = """#!/bin/sh
+echo "sbatch: error: Invalid generic resource (gres) specification" >&2
+exit 1
+"""
+
+
+@pytest.mark.slow
+def test_a_refused_sbatch_is_one_line_and_leaves_nothing(stepper, tmp_path):
+    algos, env, _ = stepper
+    bin_dir = tmp_path / "bin"
+    bin_dir.mkdir()
+    (bin_dir / "sbatch").write_text(FAIL_SBATCH)
+    (bin_dir / "sinfo").write_text("#!/bin/sh\nexit 1\n")  # the request cannot be checked before
+    for f in bin_dir.iterdir():
+        f.chmod(0o755)
+    runs_dir = tmp_path / "runs"
+    out = subprocess.run(slurm_sweep(algos, runs_dir, "refused"), cwd=ROOT, env={**env, "PATH": f"{bin_dir}:"
+                         f"{env['PATH']}"}, capture_output=True, text=True, timeout=60)
+    assert out.returncode == 2, out.stderr
+    assert out.stderr.splitlines()[-1] == ("error: sbatch refused the jobs: sbatch: error: Invalid generic resource "
+                                           "(gres) specification") and out.stderr.count("Invalid") == 1, out.stderr
+    assert not runs_dir.exists()  # no submitit folder, no .pkl files
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("backend", ["local", "submitit-local"])
+def test_a_failed_run_is_reported_by_its_error_line(stepper, tmp_path, backend):
+    algos, env, _ = stepper
+    cmd = [sys.executable, "experiments/sweep.py", "--scripts", "fake_a", "--env-ids", "cheetah", "--seeds", "3",
+           "--runs-dir", str(tmp_path / "runs"), "--algorithms-dir", str(algos), "--backend", backend]
+    out = subprocess.run(cmd, cwd=ROOT, env={**env, "FAKE_FAIL": "3"}, capture_output=True, text=True, timeout=120)
+    assert out.returncode == 1, out.stderr
+    failed = [line for line in out.stderr.splitlines() if "fake_a__cheetah__periodic__severe__default__s3" in line
+              and ("failed" in line or "exited" in line)]
+    assert failed and "ZeroDivisionError: division by zero" in failed[-1], out.stderr
+
+
 # Against a real Slurm ---------------------------------------------------------------------------------------------
 def slurm_missing():
     """Why the Slurm tests cannot run here, or None."""
@@ -263,6 +300,10 @@ def test_slurm_grid_to_ok_and_reruns_skip_queued_running_and_finished_cells(step
     algos, env, log = stepper
     runs_dir, name = tmp_path / "runs", f"t-grid-{os.getpid()}"
     cmd = slurm_sweep(algos, runs_dir, name, seeds=("1", "2"), total=100)
+    bad = [c for c in cmd if c not in ("--gpus", "0")]  # the default, 1 GPU, on this CPU node
+    out = subprocess.run(bad, cwd=ROOT, env=env, capture_output=True, text=True, timeout=60)
+    assert out.returncode == 2 and out.stderr.strip().count("\n") == 0 and "--gpus 1: no node" in out.stderr
+    assert not runs_dir.exists() and not queue(name)
     with Releaser(name):
         first = subprocess.run(cmd, cwd=ROOT, env=env, capture_output=True, text=True, timeout=60)
         assert first.returncode == 0 and "submitted 2 jobs" in first.stderr, first.stderr
@@ -278,6 +319,11 @@ def test_slurm_grid_to_ok_and_reruns_skip_queued_running_and_finished_cells(step
         done = subprocess.run([*cmd, "--wait"], cwd=ROOT, env=env, capture_output=True, text=True, timeout=60)
         assert done.returncode == 0 and "0 jobs to submit, 2 runs already done" in done.stderr, done.stderr
         assert not queue(name)
+        failing = [*slurm_sweep(algos, runs_dir, name, seeds=("3",), total=100), "--wait"]
+        out = subprocess.run(failing, cwd=ROOT, env={**env, "FAKE_FAIL": "3"}, capture_output=True, text=True,
+                             timeout=60)
+        assert out.returncode == 1 and "__s3) failed: RuntimeError: fake_a__cheetah__periodic__severe__tiny__s3 " \
+            "exited with status 1 (ZeroDivisionError: division by zero)" in out.stderr, out.stderr
 
 
 @slurm
