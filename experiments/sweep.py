@@ -551,7 +551,8 @@ def squeue():
     out = slurm_command(["squeue", "--me", "-h", "-r", "-o", "%i|%T|%r"])
     if out is None:
         return None
-    return {i: (st, reason) for i, st, reason in (line.split("|", 2) for line in out.splitlines() if line.count("|") == 2)}
+    rows = (line.split("|", 2) for line in out.splitlines() if line.count("|") == 2)
+    return {job: (st, reason) for job, st, reason in rows}
 
 
 def queued_cells(runs, runs_dir, queue):

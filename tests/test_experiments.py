@@ -151,7 +151,8 @@ def test_a_cell_runs_in_one_sweep_or_job_at_a_time(tmp_path):
 
 
 def test_slurm_requests_are_checked_against_the_partitions_nodes():
-    sinfo = "debug*|2|21694|(null)|infinite\ngpu|64|512000|gpu:a100:4(S:0-1)|2-00:00:00\ngpu|32|256000|gpu:2|2-00:00:00\n"
+    sinfo = ("debug*|2|21694|(null)|infinite\ngpu|64|512000|gpu:a100:4(S:0-1)|2-00:00:00\n"
+             "gpu|32|256000|gpu:2|2-00:00:00\n")  # sinfo -h -N -o '%P|%c|%m|%G|%l': two GPU nodes
     args = sweep.parse_args(["--backend", "slurm"])  # the defaults: 1 GPU, 8 CPUs, 32 GB, 2880 min
     assert sweep.resource_problems(args, sinfo) == [
         "--cpus-per-task 8: the largest node of partition debug has 2 CPUs",

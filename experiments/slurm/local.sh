@@ -115,7 +115,11 @@ up() {
     slurmd
     for _ in $(seq 100); do
         state=$(sinfo -h -N -o %t 2>/dev/null | head -1)
-        case "$state" in idle|mix|alloc) echo "local.sh: Slurm up: node $(hostname -s) $state, partitions debug (default), high${params:+, preempt_send_user_signal}" >&2; return 0 ;; esac
+        case "$state" in idle|mix|alloc)
+            echo "local.sh: Slurm up: node $(hostname -s) $state, partitions debug (default) and high" \
+                 "${params:+(preempt_send_user_signal)}" >&2
+            return 0 ;;
+        esac
         sleep 0.2
     done
     die "the node did not come up (sinfo: ${state:-nothing}); logs in $LOGS"
