@@ -1,13 +1,13 @@
 """experiments/sweep.py and experiments/plot.py: the grid and its run names, which runs a rerun skips, resumes or
-reruns, the dry-run counts of the paper grids, the Slurm job list, the bootstrap CI by hand, the figures' data on
-hand-made runs; slow: sweeps of a fake script (local pool and submitit's local executor) and one real tiny sweep."""
+reruns, the dry-run counts of the paper grids, the Slurm job list and request checks, the bootstrap CI by hand, the
+figures' data on hand-made runs; slow: sweeps of a fake script (local pool and submitit's local executor) and one
+real tiny sweep. A Slurm job's signals and sweeps on a real Slurm: test_slurm.py."""
 import json
 import os
 import pickle
 import signal
 import subprocess
 import sys
-import threading
 import time
 from pathlib import Path
 
@@ -621,6 +621,7 @@ def test_slurm_backend_submits_one_array_job_with_the_flags(tmp_path, monkeypatc
     bin_dir = tmp_path / "bin"  # a fake Slurm: srun exists, sbatch keeps the script it was given
     bin_dir.mkdir()
     (bin_dir / "srun").write_text("#!/bin/sh\n")
+    (bin_dir / "squeue").write_text("#!/bin/sh\n")  # an empty queue: no cell is queued already
     (bin_dir / "sbatch").write_text(SBATCH)
     for f in bin_dir.iterdir():
         f.chmod(0o755)
@@ -637,32 +638,6 @@ def test_slurm_backend_submits_one_array_job_with_the_flags(tmp_path, monkeypatc
                  "#SBATCH --job-name=fast-slow-sf"):
         assert line in script, line
     assert len(list((tmp_path / "runs" / "submitit").rglob("*_submitted.pkl"))) == len(runs) - 1
-
-
-@pytest.mark.slow
-def test_a_preempted_job_stops_its_run_for_a_checkpoint_and_the_requeued_job_resumes(fake, tmp_path):
-    algos, env, log = fake
-    os.environ["FAKE_LOG"], os.environ["FAKE_SLEEP"] = env["FAKE_LOG"], "100"
-    try:
-        run = sweep.expand(dict(scripts=["fake_a"], env_ids=["cheetah"], seeds=[1]))[0]
-        job = sweep.Job(run, tmp_path / "runs" / run.name, algos, 1)
-        result = {}
-        thread = threading.Thread(target=lambda: result.update(error=pytest.raises(RuntimeError, job)))
-        thread.start()
-        while job._proc is None or not list((tmp_path / "runs" / run.name).glob("*/checkpoint.pt")):
-            time.sleep(0.05)
-        job._proc.send_signal(signal.SIGUSR2)  # Slurm's time-limit signal, if it reaches the run, does not kill it
-        time.sleep(0.3)
-        assert job._proc.poll() is None
-        requeued = job.checkpoint()  # what submitit calls on the time-limit / pre-emption signal
-        thread.join(30)
-        assert "status 130" in str(result["error"].value)
-        assert sweep.state(job.cell_dir)[0] == "resume"
-        os.environ["FAKE_SLEEP"] = "0"
-        assert requeued.function() == run.name  # the requeued job
-        assert calls(log)[-1][1] == "--resume" and sweep.state(job.cell_dir)[0] == "done"
-    finally:
-        del os.environ["FAKE_LOG"], os.environ["FAKE_SLEEP"]
 
 
 def ignore_sigint():

@@ -393,9 +393,27 @@ def test_slurm_scancel_running_and_pending_then_a_rerun_resumes(stepper, tmp_pat
         subprocess.run(["scancel", "-n", name], check=True)
         err = proc.communicate(timeout=60)[1]
         assert proc.returncode == 1 and "0 jobs ok, 2 failed" in err, err
-        assert "failed: " in err and "rerun the sweep to resume it" in err
+        assert "failed: " in err and "rerun the sweep to resume it" in err and "sacct" not in err
         assert attempts(log, 1)[0][2] == "interrupted" and not attempts(log, 2)
         again = subprocess.run(cmd, cwd=ROOT, env=env, capture_output=True, text=True, timeout=90)
     assert again.returncode == 0 and "2 jobs ok, 0 failed" in again.stderr, again.stderr
     assert_nothing_lost(log, 100, seed=1)
     assert attempts(log, 2) == [(0, 100, "ok")]
+
+
+@slurm
+@pytest.mark.slurm
+@pytest.mark.slow
+def test_slurm_real_script_tiny_cell_to_ok(tmp_path):
+    """The real td3.py as a Slurm job (its imports, envs, headless rendering under slurmd), 300 steps."""
+    runs_dir, name = tmp_path / "runs", f"t-real-{os.getpid()}"
+    flags = ("tiny=--total-timesteps 300 --learning-starts 100 --batch-size 32 --hidden-dim 32 --buffer-size 1000 "
+             "--eval-frequency 300 --eval-episodes 1 --no-progress")
+    cmd = [sys.executable, "experiments/sweep.py", "--scripts", "td3", "--env-ids", "cheetah", "--seeds", "1",
+           "--flags", flags, "--runs-dir", str(runs_dir), "--backend", "slurm", "--gpus", "0", "--cpus-per-task", "1",
+           "--mem-gb", "2", "--job-name", name, "--wait"]
+    with Releaser(name):
+        out = subprocess.run(cmd, cwd=ROOT, env=user_env(), capture_output=True, text=True, timeout=180)
+    assert out.returncode == 0 and "1 jobs ok, 0 failed" in out.stderr, out.stderr
+    what, run_dir = sweep.state(runs_dir / "td3__cheetah__periodic__severe__tiny__s1")
+    assert what == "done" and sweep.read_summary(run_dir)["global_step"] == 300
