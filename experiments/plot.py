@@ -358,6 +358,7 @@ def make_figures(runs, out):
                 n = max(len(d["mean"]) for d in data.values())
                 ax.set_xticks(np.arange(n) + 0.4 - width / 2, [f"segment {s + 1}" for s in range(n)])
                 ax.set_ylabel("env steps to a good policy")
+                ax.margins(y=0.12)  # room for the "never" counts
                 ax.legend(fontsize=7, title="mean, 95 % bootstrap CI; hatched: k/n seeds never got there "
                           "(counted as the whole segment)", title_fontsize=5)
                 ax.set_title(title(key))
