@@ -17,6 +17,7 @@ moved into `{cell}/stale/` and run again.
 import argparse
 import difflib
 import fcntl
+import getpass
 import json
 import os
 import shlex
@@ -28,7 +29,7 @@ import tempfile
 import time
 import tomllib
 from collections import defaultdict
-from dataclasses import asdict, dataclass, replace
+from dataclasses import asdict, dataclass
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -285,8 +286,8 @@ def ignore_signals(signals):
 def is_error(line):
     """`SomeError: ...` (a traceback's last line) or `error: ...` (a script's bad-input line)."""
     name = line.split(":", 1)[0]
-    return ":" in line and (name == "error" or ": error:" in line or (name.replace(".", "").isidentifier()
-                                               and name.endswith(("Error", "Exception", "Exit", "Interrupt"))))
+    exception = name.replace(".", "").isidentifier() and name.endswith(("Error", "Exception", "Exit", "Interrupt"))
+    return ":" in line and (name == "error" or ": error:" in line or exception)
 
 
 def error_line(text):
@@ -548,7 +549,7 @@ def slurm_command(cmd):
 
 def squeue():
     """{job id: (state, reason)} of this user's jobs in the queue, one per array task (123_4), or None."""
-    out = slurm_command(["squeue", "--me", "-h", "-r", "-o", "%i|%T|%r"])
+    out = slurm_command(["squeue", "-u", getpass.getuser(), "-h", "-r", "-o", "%i|%T|%r"])  # -r: array tasks
     if out is None:
         return None
     rows = (line.split("|", 2) for line in out.splitlines() if line.count("|") == 2)
