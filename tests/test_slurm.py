@@ -224,7 +224,10 @@ def slurm_missing():
     """Why the Slurm tests cannot run here, or None."""
     if shutil.which("sbatch") is None:
         return "no sbatch on PATH (as root on Debian, experiments/slurm/local.sh up starts a one-node Slurm)"
-    out = subprocess.run(["sinfo", "-h", "-o", "%P %a"], capture_output=True, text=True)
+    try:
+        out = subprocess.run(["sinfo", "-h", "-o", "%P %a"], capture_output=True, text=True, timeout=30)
+    except subprocess.TimeoutExpired:
+        return "sinfo did not answer in 30 s"
     if out.returncode != 0 or "up" not in out.stdout:
         return f"sinfo finds no Slurm partition up: {(out.stderr or out.stdout).strip()[:200]}"
     return None
@@ -238,7 +241,8 @@ def ours():
         return False
 
 
-slurm = pytest.mark.skipif(slurm_missing() is not None, reason=str(slurm_missing()))
+MISSING = slurm_missing()
+slurm = pytest.mark.skipif(MISSING is not None, reason=str(MISSING))
 local_cluster = pytest.mark.skipif(not ours(), reason="needs the cluster of experiments/slurm/local.sh "
                                                       "(partitions debug and high, pre-emption by partition)")
 
