@@ -352,8 +352,8 @@ def preempt_when_running(name, log):
     wait_until(lambda: attempts(log), 60, "start of the run")
     time.sleep(1)
     cpus = subprocess.run(["sinfo", "-h", "-N", "-p", "high", "-o", "%c"], capture_output=True, text=True).stdout
-    subprocess.run(["sbatch", "-p", "high", "-c", cpus.split()[0], "--mem", "100M", "-J", name, "--wrap", "sleep 1"],
-                   check=True, capture_output=True)
+    subprocess.run(["sbatch", "-p", "high", "-c", cpus.split()[0], "--mem", "100M", "-J", name, "-o", "/dev/null",
+                    "--wrap", "sleep 1"], check=True, capture_output=True)
     return time.time()
 
 
