@@ -219,6 +219,15 @@ def test_a_failed_run_is_reported_by_its_error_line(stepper, tmp_path, backend):
     assert failed and "ZeroDivisionError: division by zero" in failed[-1], out.stderr
 
 
+@pytest.mark.slow
+def test_a_job_requeued_max_requeues_times_fails_instead(stepper, tmp_path):
+    algos, env, log = stepper
+    rc, calls, _, cell, folder, out = submitit_job(tmp_path, algos, env, signal.SIGUSR2, restarts=100)
+    assert not [args for _, args in calls if args.startswith("requeue")] and sweep.state(cell)[0] == "resume", out
+    with open(next(folder.glob("*_result.pkl")), "rb") as f:
+        assert "requeued 100 times already (--max-requeues)" in pickle.load(f)[1]
+
+
 # Against a real Slurm ---------------------------------------------------------------------------------------------
 def slurm_missing():
     """Why the Slurm tests cannot run here, or None."""
