@@ -1,5 +1,6 @@
 """Tests for consolidation.py (paper Section 4, Eqs. 12-14; docs/consolidation.md)."""
 import copy
+import functools
 import io
 import os
 import sys
@@ -11,6 +12,8 @@ import torch.nn as nn
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 from consolidation import Consolidation  # noqa: E402
+
+Paper = functools.partial(Consolidation, chain="paper")  # the tests written for Appendix B's chain
 
 
 def flat(net):
@@ -39,7 +42,7 @@ class ReferenceChain:
 def test_step_matches_hand_computed_euler_step_k3():
     # C = (2, 4, 8), g = (0.125, 0.0625, 0.03125), eta = (0.5, 0.25, 0.125); u_1 = the live param [1, 0].
     p = torch.tensor([1.0, 0.0])
-    c = Consolidation([p], num_variables=3)
+    c = Paper([p], num_variables=3)
     c.hidden[0] = torch.tensor([0.0, 2.0])  # u_2
     c.hidden[1] = torch.tensor([4.0, -8.0])  # u_3
     c.step()
@@ -59,7 +62,7 @@ def test_no_backflow_leaves_u1_to_its_gradient_and_moves_u2_to_uK_as_before():
     # The K = 3 example above with backflow=False: row 0 of L is zero, so Eq. 12 loses its pull of u_2 on u_1;
     # u_2 (forward flow from u_1, backflow from u_3) and u_3 (leak) take the same values as with backflow.
     p = torch.tensor([1.0, 0.0])
-    c = Consolidation([p], num_variables=3, backflow=False)
+    c = Paper([p], num_variables=3, backflow=False)
     c.hidden[0] = torch.tensor([0.0, 2.0])  # u_2
     c.hidden[1] = torch.tensor([4.0, -8.0])  # u_3
     c.step()
@@ -68,14 +71,14 @@ def test_no_backflow_leaves_u1_to_its_gradient_and_moves_u2_to_uK_as_before():
     expected = torch.tensor([[1.0, 0.0], [0.09375, 1.78125], [3.953125, -7.890625]], dtype=torch.float64)
     assert torch.equal(c.rows(), expected) and torch.equal(p, expected[0].float())
     assert torch.equal(c.L[0], torch.zeros(3, dtype=torch.float64))
-    assert torch.equal(c.L[1:], Consolidation([torch.zeros(2)], num_variables=3).L[1:])  # rows 2..K unchanged
+    assert torch.equal(c.L[1:], Paper([torch.zeros(2)], num_variables=3).L[1:])  # rows 2..K unchanged
     p.add_(0.5)  # a gradient step of u_1: the chain step keeps it bitwise, the slow rows follow it
     c.step()
     assert torch.equal(p, torch.tensor([1.5, 0.5])) and c.hidden[0, 0] > 0.09375
 
 
 def test_matrix_is_tridiagonal_with_paper_rates_and_lr_scaling():
-    c = Consolidation([torch.zeros(2)], num_variables=3)
+    c = Paper([torch.zeros(2)], num_variables=3)
     assert torch.equal(c.C, torch.tensor([2.0, 4.0, 8.0], dtype=torch.float64))
     assert torch.equal(c.g, torch.tensor([0.125, 0.0625, 0.03125], dtype=torch.float64))
     expected_L = torch.tensor([
@@ -86,10 +89,10 @@ def test_matrix_is_tridiagonal_with_paper_rates_and_lr_scaling():
     assert c.L.dtype == c.matrix.dtype == torch.float64  # the step runs in float64 whatever the params' dtype
     assert torch.equal(c.L, expected_L)
     assert torch.equal(c.matrix, torch.eye(3, dtype=torch.float64) + expected_L)
-    half = Consolidation([torch.zeros(2)], num_variables=3, lr=0.5)
+    half = Paper([torch.zeros(2)], num_variables=3, lr=0.5)
     assert torch.equal(half.L, 0.5 * expected_L)
 
-    c9 = Consolidation([torch.zeros(1)], num_variables=9)
+    c9 = Paper([torch.zeros(1)], num_variables=9)
     M = c9.matrix
     zeros = torch.zeros(9, 9, dtype=torch.float64)
     assert torch.equal(torch.triu(M, 2), zeros) and torch.equal(torch.tril(M, -2), zeros)
@@ -109,7 +112,7 @@ def test_100k_steps_at_k9_match_an_exact_float64_chain():
     w0 = torch.rand(N, generator=gen) * 0.2 - 0.1
     pushes = torch.randn(T, N, generator=gen) * 1e-4
     p = w0.clone()
-    c = Consolidation([p], num_variables=K)
+    c = Paper([p], num_variables=K)
     ref = ReferenceChain(np.tile(w0.numpy(), (K, 1)))
     start, ref_start = c.rows().numpy(), ref.r.copy()
     for push, push64 in zip(pushes.unbind(), pushes.double().numpy()):
@@ -131,7 +134,7 @@ def test_slow_rows_keep_sub_fp32_ulp_pulls():
     gen = torch.Generator().manual_seed(1)
     w0 = torch.rand(64, generator=gen) * 0.2 - 0.1
     p = w0.clone()
-    c = Consolidation([p], num_variables=K)
+    c = Paper([p], num_variables=K)
     ref = ReferenceChain(np.tile(w0.numpy(), (K, 1)))
     start, ref_start = c.rows().numpy(), ref.r.copy()
     for _ in range(100):
@@ -154,7 +157,7 @@ def test_exact_false_is_the_all_fp32_chain():
     gen = torch.Generator().manual_seed(1)
     w0 = torch.rand(64, generator=gen) * 0.2 - 0.1
     p = w0.clone()
-    c = Consolidation([p], num_variables=K, exact=False)
+    c = Paper([p], num_variables=K, exact=False)
     assert c.hidden.dtype == torch.float32 and c.rows().dtype == c.distances().dtype == torch.float64
     U = w0.expand(K, -1).clone()  # the old all-fp32 block, row 0 = u_1
     diag, lower, upper = (torch.diagonal(c.L, d).float()[:, None] for d in (0, -1, 1))
@@ -180,9 +183,9 @@ def test_gradient_step_on_live_params_is_seen_as_u1_half(opt_name, optimizer_fir
         lambda: torch.optim.Adam(net.parameters(), lr=0.01))
     if optimizer_first:
         opt = make_opt()
-        c = Consolidation(list(net.parameters()), num_variables=4)
+        c = Paper(list(net.parameters()), num_variables=4)
     else:
-        c = Consolidation(list(net.parameters()), num_variables=4)
+        c = Paper(list(net.parameters()), num_variables=4)
         opt = make_opt()
     x, y = torch.randn(16, 3), torch.randn(16, 2)
     for _ in range(3):
@@ -203,7 +206,7 @@ def test_gradient_step_on_live_params_is_seen_as_u1_half(opt_name, optimizer_fir
 def test_step_input_reaches_slower_variables_later_and_smaller():
     K = 6
     p = torch.zeros(1)
-    c = Consolidation([p], num_variables=K)
+    c = Paper([p], num_variables=K)
     hist = []
     for _ in range(1500):
         p.fill_(1.0)  # hold u_1^{t+1/2} = 1 (a step input), everything else starts at 0
@@ -219,7 +222,7 @@ def test_step_input_steady_state_k3():
     # held u_1 = 1: steady flow J through g_12, g_23 and the leak g_34: u_k = J sum_{j>=k} 1/g_j,
     # 1/g = (8, 16, 32) -> u_2 = 48/56 = 6/7, u_3 = 32/56 = 4/7.
     p = torch.zeros(1, dtype=torch.float64)
-    c = Consolidation([p], num_variables=3)
+    c = Paper([p], num_variables=3)
     for _ in range(8000):
         p.fill_(1.0)
         c.step()
@@ -229,7 +232,7 @@ def test_step_input_steady_state_k3():
 
 def test_leak_drains_the_chain_monotonically():
     p = torch.ones(1)
-    c = Consolidation([p], num_variables=3)  # all variables start at 1, nothing drives u_1
+    c = Paper([p], num_variables=3)  # all variables start at 1, nothing drives u_1
     totals = []
     for _ in range(5000):
         c.step()
@@ -243,7 +246,7 @@ def test_only_the_leak_changes_the_capacity_weighted_total():
     torch.manual_seed(0)
     for K, lr in ((3, 1.0), (9, 1.0), (9, 0.5)):
         p = torch.randn(5, dtype=torch.float64)
-        c = Consolidation([p], num_variables=K, lr=lr)
+        c = Paper([p], num_variables=K, lr=lr)
         c.hidden[:] = torch.randn(K - 1, 5, dtype=torch.float64)
         for _ in range(10):
             total_before, uK = c.C @ c.rows(), c.hidden[-1].clone()
@@ -255,7 +258,7 @@ def test_only_the_leak_changes_the_capacity_weighted_total():
 def test_state_dict_round_trip_is_bitwise_and_restores_the_live_params(exact):
     torch.manual_seed(0)
     net = nn.Sequential(nn.Linear(3, 4), nn.ReLU(), nn.Linear(4, 2))
-    c = Consolidation(list(net.parameters()), num_variables=6, exact=exact)
+    c = Paper(list(net.parameters()), num_variables=6, exact=exact)
     opt = torch.optim.SGD(net.parameters(), lr=0.1)
     for _ in range(5):
         opt.zero_grad()
@@ -263,7 +266,7 @@ def test_state_dict_round_trip_is_bitwise_and_restores_the_live_params(exact):
         opt.step()
         c.step()
     sd = c.state_dict()
-    assert set(sd) == {"u", "num_variables", "g12", "c1", "lr"}
+    assert set(sd) == {"u", "num_variables", "g12", "c1", "lr", "update_step", "chain", "scaling", "recall_mask", "clip"}
     assert sd["u"].dtype == torch.float64 and sd["u"].shape == (6, 26)
     assert torch.equal(sd["u"][0], flat(net).double())  # row 0: the live params, exactly
     if exact:  # the hidden rows use float64's extra bits
@@ -275,7 +278,7 @@ def test_state_dict_round_trip_is_bitwise_and_restores_the_live_params(exact):
     assert not torch.equal(sd["u"], c.rows())
 
     net2 = nn.Sequential(nn.Linear(3, 4), nn.ReLU(), nn.Linear(4, 2))
-    c2 = Consolidation(list(net2.parameters()), num_variables=6, exact=exact)
+    c2 = Paper(list(net2.parameters()), num_variables=6, exact=exact)
     assert not torch.equal(flat(net2), flat(net))
     c2.load_state_dict(torch.load(buf, weights_only=True))
     assert torch.equal(c2.rows(), sd["u"])  # bitwise, hidden rows included
@@ -284,13 +287,13 @@ def test_state_dict_round_trip_is_bitwise_and_restores_the_live_params(exact):
     c2.step()  # and still linked: the step moves the live params
     assert not torch.equal(flat(net2), sd["u"][0].float())
     with pytest.raises(ValueError):
-        Consolidation([torch.zeros(3)], num_variables=3).load_state_dict(sd)
+        Paper([torch.zeros(3)], num_variables=3).load_state_dict(sd)
 
 
 def test_net_state_dict_holds_only_the_live_params():
     # torch.save stores a view's whole storage: the live params must not be views into the (K, N) chain
     net = nn.Sequential(nn.Linear(64, 64), nn.Linear(64, 64))
-    c = Consolidation(list(net.parameters()), num_variables=9)
+    c = Paper(list(net.parameters()), num_variables=9)
     c.step()
     nbytes = 4 * c.live.numel()
     buf = io.BytesIO()
@@ -304,7 +307,7 @@ def test_net_state_dict_holds_only_the_live_params():
 def test_net_load_state_dict_and_deepcopy_keep_working():
     torch.manual_seed(0)
     net, other = nn.Linear(3, 2), nn.Linear(3, 2)
-    c = Consolidation(list(net.parameters()), num_variables=3)
+    c = Paper(list(net.parameters()), num_variables=3)
     net.load_state_dict(other.state_dict())  # in-place copy into the views
     assert torch.equal(c.live, flat(other)) and torch.equal(c.rows()[0], flat(other).double())
     target = copy.deepcopy(net)  # a target net gets its own storage
@@ -319,7 +322,7 @@ def test_net_load_state_dict_and_deepcopy_keep_working():
 @pytest.mark.parametrize("K", [3, 6, 9])
 def test_shapes(K):
     net = nn.Linear(4, 3)
-    c = Consolidation(list(net.parameters()), num_variables=K)
+    c = Paper(list(net.parameters()), num_variables=K)
     assert c.rows().shape == (K, 15) and c.rows().dtype == torch.float64
     assert c.hidden.shape == (K - 1, 15) and c.hidden.dtype == torch.float64
     assert c.live.shape == (15,) and c.live.dtype == torch.float32
@@ -339,17 +342,17 @@ def test_shapes(K):
                                     dict(lr=0.0), dict(lr=-1.0)])
 def test_invalid_args_raise(kwargs):
     with pytest.raises(ValueError):
-        Consolidation([torch.zeros(2)], **kwargs)
+        Paper([torch.zeros(2)], **kwargs)
 
 
 def test_empty_or_mixed_params_raise():
     with pytest.raises(ValueError):
-        Consolidation([])
+        Paper([])
     with pytest.raises(ValueError):
-        Consolidation([torch.zeros(2), torch.zeros(2, dtype=torch.float64)])
+        Paper([torch.zeros(2), torch.zeros(2, dtype=torch.float64)])
     shared = torch.zeros(2)
     with pytest.raises(ValueError):
-        Consolidation([shared, shared])
+        Paper([shared, shared])
 
 
 def test_multiple_params_rows_follow_parameter_order():
@@ -357,7 +360,7 @@ def test_multiple_params_rows_follow_parameter_order():
     net = nn.Sequential(nn.Linear(3, 4), nn.Tanh(), nn.Linear(4, 2))
     params = list(net.parameters())
     init = [p.detach().clone() for p in params]
-    c = Consolidation(params, num_variables=3)
+    c = Paper(params, num_variables=3)
     assert c.rows().shape == (3, 12 + 4 + 8 + 2)
     offsets = [0, 12, 16, 24, 26]
     for k in range(3):
@@ -377,8 +380,8 @@ def test_cuda_matches_cpu():
     torch.manual_seed(0)
     net = nn.Sequential(nn.Linear(5, 8), nn.ReLU(), nn.Linear(8, 3))
     net_gpu = copy.deepcopy(net).cuda()
-    c_cpu = Consolidation(list(net.parameters()), num_variables=9)
-    c_gpu = Consolidation(list(net_gpu.parameters()), num_variables=9)
+    c_cpu = Paper(list(net.parameters()), num_variables=9)
+    c_gpu = Paper(list(net_gpu.parameters()), num_variables=9)
     assert c_gpu.hidden.is_cuda and c_gpu.live.is_cuda and c_gpu.matrix.is_cuda
     for c in (c_cpu, c_gpu):
         c.hidden[:] = torch.linspace(-1, 1, c.hidden.shape[1], dtype=torch.float64, device=c.hidden.device)
@@ -398,7 +401,7 @@ def test_fused_step_equals_the_plain_step_and_runs_inside_a_compiled_update():
     for K, exact, backflow in [(9, True, True), (9, True, False), (3, False, True)]:
         nets = [nn.Sequential(nn.Linear(7, 5), nn.Linear(5, 3)) for _ in range(2)]
         nets[1].load_state_dict(nets[0].state_dict())
-        plain, fused = (Consolidation(list(net.parameters()), K, exact=exact, backflow=backflow, fused=f)
+        plain, fused = (Paper(list(net.parameters()), K, exact=exact, backflow=backflow, fused=f)
                         for net, f in zip(nets, (False, True)))
         version = fused.hidden._version
         for t in range(300):
@@ -417,7 +420,7 @@ def test_fused_step_equals_the_plain_step_and_runs_inside_a_compiled_update():
 
     nets = [nn.Linear(4, 3) for _ in range(2)]
     nets[1].load_state_dict(nets[0].state_dict())
-    chains = [Consolidation(list(net.parameters()), 3, fused=f) for net, f in zip(nets, (False, True))]
+    chains = [Paper(list(net.parameters()), 3, fused=f) for net, f in zip(nets, (False, True))]
     opts = [torch.optim.SGD(net.parameters(), lr=0.1) for net in nets]
 
     def update(net, opt, cons, x):  # the SC scripts' shape: a gradient step, then the chain step
