@@ -2,6 +2,7 @@
 import copy
 import functools
 import io
+import math
 import os
 import sys
 
@@ -438,3 +439,213 @@ def test_fused_step_equals_the_plain_step_and_runs_inside_a_compiled_update():
         compiled(nets[1], opts[1], chains[1], x)
     torch.testing.assert_close(chains[1].rows(), chains[0].rows(), rtol=1e-6, atol=1e-7)
     assert not torch.equal(chains[0].rows()[0], chains[0].rows()[1])
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# The authors' chain (chain="authors", the default; docs/consolidation.md)
+# ---------------------------------------------------------------------------------------------------------------
+def authors_sweep(r, n, c1=2.0, s=20.0, lr=1.0, masks=True, clip=10.0, backflow=True):
+    """One update of the authors' chain, written from its description, in float64 numpy on r (K, N), in place:
+    beakers 0..K-1, capacities 1, c1, c1^2, ..., c1^K (the last for the leak), one flow 1/s; timescale of beaker
+    i = ceil(20 c_i); the recall from beaker i+1 into beaker i waits until the update count n passes it."""
+    K = r.shape[0]
+    cap = [1.0] + [c1**i for i in range(1, K + 1)]
+    g = 1.0 / s
+
+    def recall_open(i):  # from beaker i+1 into beaker i
+        return not masks or math.ceil(cap[i] / (g * lr)) < n
+
+    def move(i, target, a):
+        d = (target - r[i]) * a
+        if clip:
+            d = d * min(1.0, clip / (np.sqrt(np.sum(d * d)) + 1e-6))
+        r[i] += d
+
+    if backflow and recall_open(0):
+        move(0, r[1], g / cap[1] * lr)
+    for i in range(1, K):
+        move(i, r[i - 1], g / cap[i] * lr)  # r[i - 1] is already this update's value
+        if i < K - 1:
+            if recall_open(i):
+                move(i, r[i + 1], g / cap[i + 1] * lr)  # r[i + 1] not yet
+        else:
+            move(i, 0.0, g / cap[K] * lr)  # the leak
+
+
+def run_both(K, steps, push, seed=0, init_scale=0.3, **kw):
+    """The chain on a small net and the reference above, driven by the same fp32 pushes of u_1 (an optimizer's
+    steps), from independently drawn hidden rows. Returns (chain, reference rows, live fp32 of the reference)."""
+    gen = torch.Generator().manual_seed(seed)
+    net = nn.Sequential(nn.Linear(4, 5), nn.Tanh(), nn.Linear(5, 3))
+    N = sum(p.numel() for p in net.parameters())
+    init = [init_scale * torch.randn(N, generator=gen, dtype=torch.float64) for _ in range(K - 1)]
+    names = dict(c1="c1", s="scaling", lr="lr", masks="recall_mask", clip="clip", backflow="backflow")
+    c = Consolidation(list(net.parameters()), K, init=init, **{names[k]: v for k, v in kw.items()})
+    live32 = flat(net).numpy().copy()
+    r = np.stack([live32.astype(np.float64)] + [t.numpy() for t in init])
+    for n in range(steps):
+        p = (torch.randn(N, generator=gen) * push).numpy()
+        with torch.no_grad():
+            c.live.add_(torch.from_numpy(p))
+        live32 = live32 + p  # the same fp32 add
+        r[0] = live32.astype(np.float64)
+        authors_sweep(r, n, **kw)
+        live32 = r[0].astype(np.float32)
+        c.step()
+    return c, r, live32
+
+
+@pytest.mark.parametrize("K, kw", [(9, {}), (4, dict(backflow=False)), (5, dict(c1=3.0, s=10.0, lr=0.5)),
+                                   (6, dict(masks=False, clip=None))])
+def test_authors_chain_matches_its_reference_over_thousands_of_steps(K, kw):
+    """3,000 updates with random pushes of u_1 between them (every mask opens at K = 9: T_7 = 2,560): bitwise
+    the reference sweep, hidden rows and live params (no clip binds here)."""
+    c, r, live32 = run_both(K, 3000, 1e-2, **kw)
+    assert c.update_step == 3000 and c.mask().tolist() == [1.0] * K
+    assert np.array_equal(c.hidden.numpy(), r[1:]) and np.array_equal(c.live.numpy(), live32)
+    assert (np.abs(np.diff(r, axis=0)).max(axis=1) > 1e-4).all()  # the rows still differ (independent init)
+
+
+def test_authors_timescales_and_masks_switch_on_exactly_at_them():
+    c = Consolidation([torch.zeros(3)], 9)
+    # T_i = ceil(c_i / (g lr)) = 20 c_i, c_i = 1, 2, 4, ..., 256
+    assert c.timescales.tolist() == [20, 40, 80, 160, 320, 640, 1280, 2560, 5120]
+    assert c.C.tolist() == [1, 2, 4, 8, 16, 32, 64, 128, 256] and c.C_leak == 512
+    opens = {}
+    for n in range(2600):
+        assert c.update_step == n
+        m = c.mask().tolist()
+        for k in range(1, 9):
+            if m[k] and k not in opens:
+                opens[k] = n
+        assert m[0] == 1.0 and all(a >= b for a, b in zip(m, m[1:]))  # faster variables open first
+        c.step()
+    # mask_k = [T_{k-1} < n]: the first update to recall from variable k is n = T_{k-1} + 1
+    assert opens == {k: 20 * 2 ** (k - 1) + 1 for k in range(1, 9)}
+    assert Consolidation([torch.zeros(3)], 9, recall_mask=False).mask().tolist() == [1.0] * 9
+    assert Paper([torch.zeros(3)], 9).mask().tolist() == [1.0] * 9
+
+
+def test_authors_recall_into_u1_starts_at_update_21():
+    """Behaviour of the mask on u_1: with u_2 away from u_1, no pull until the update count passes T_0 = 20."""
+    p = torch.zeros(2)
+    c = Consolidation([p], 3, init=[torch.ones(2), torch.ones(2)])
+    for n in range(21):  # n = 0..20: mask_1 = [20 < n] = 0
+        c.step()
+        assert torch.equal(p, torch.zeros(2)), n
+    c.step()  # n = 21: p += (u_2 - p) g / c_1 with u_2 = 0.975^21 (21 forward moves toward u_1 = 0, no recall)
+    assert p.tolist() == [pytest.approx(0.025 * 0.975**21, rel=1e-7)] * 2
+
+
+def test_authors_clip_binds_on_a_huge_push_as_the_reference():
+    """A push of 1e3 per entry makes the moves toward u_1 hundreds in L2 norm: each is clipped to 10."""
+    K = 5
+    c, r, live32 = run_both(K, 50, 1e3, seed=3)
+    torch.testing.assert_close(c.hidden, torch.from_numpy(r[1:]), rtol=1e-12, atol=1e-9)
+    torch.testing.assert_close(c.live, torch.from_numpy(live32), rtol=1e-6, atol=1e-6)
+    fresh = Consolidation([torch.zeros(400, dtype=torch.float64)], 3)  # n = 0: every recall masked
+    fresh.live.add_(1e3)
+    fresh.step()  # u_2 moves toward u_1 by 0.025 * 1e3 * sqrt(400) = 500 unclipped: clipped to 10
+    assert torch.linalg.vector_norm(fresh.hidden[0]).item() == pytest.approx(10.0, rel=1e-6)
+    assert torch.equal(fresh.live, torch.full((400,), 1e3, dtype=torch.float64))  # recall into u_1 masked
+    unclipped = Consolidation([torch.zeros(2)], K, clip=None)
+    assert unclipped.clip is None and Consolidation([torch.zeros(2)], K, clip=0).clip is None
+
+
+def test_authors_resume_mid_mask_is_bitwise_the_uninterrupted_run():
+    """state_dict at update 30 (mask_2 opens at 41), torch.save/load, a fresh chain (other init), 30 more updates:
+    the same chain and live params as the uninterrupted run, bit for bit, and the same masks on the way."""
+    K, gen = 6, torch.Generator().manual_seed(5)
+    nets = [nn.Linear(3, 4) for _ in range(2)]
+    nets[1].load_state_dict(nets[0].state_dict())
+    a = Consolidation(list(nets[0].parameters()), K, init=[torch.randn(16, generator=gen) for _ in range(K - 1)])
+    pushes = torch.randn(60, 16, generator=gen) * 1e-2
+    for t in range(30):
+        a.live.add_(pushes[t])
+        a.step()
+    buf = io.BytesIO()
+    torch.save(a.state_dict(), buf)
+    buf.seek(0)
+    b = Consolidation(list(nets[1].parameters()), K)  # hidden rows start at u_1: only the state can restore them
+    b.load_state_dict(torch.load(buf, weights_only=True))
+    assert b.update_step == 30 and torch.equal(b.rows(), a.rows()) and torch.equal(b.mask(), a.mask())
+    for t in range(30, 60):
+        for c in (a, b):
+            c.live.add_(pushes[t])
+            c.step()
+        assert torch.equal(b.mask(), a.mask())
+    assert torch.equal(b.rows(), a.rows()) and torch.equal(flat(nets[1]), flat(nets[0]))
+    assert a.mask().tolist() == [1, 1, 1, 0, 0, 0]  # 60 > T_0, T_1 = 20, 40; T_2 = 80 not yet
+
+
+def test_chain_states_do_not_cross():
+    sd = Consolidation([torch.zeros(3)], 3).state_dict()
+    assert sd["chain"] == "authors" and sd["update_step"] == 0
+    with pytest.raises(ValueError, match="chain"):
+        Paper([torch.zeros(3)], 3).load_state_dict(sd)
+    old = {k: v for k, v in Paper([torch.ones(3)], 3).state_dict().items() if k not in ("chain", "update_step")}
+    with pytest.raises(ValueError, match="before the chain option"):  # a checkpoint from before the option
+        Consolidation([torch.zeros(3)], 3).load_state_dict(old)
+    p = Paper([torch.zeros(3)], 3)
+    p.load_state_dict(old)
+    assert p.update_step == 0 and torch.equal(p.rows(), torch.ones(3, 3, dtype=torch.float64))
+    with pytest.raises(ValueError):
+        Consolidation([torch.zeros(2)], 3, chain="jacobi")
+
+
+def test_independent_init_sets_the_hidden_rows():
+    torch.manual_seed(0)
+    net, others = nn.Linear(3, 2), [nn.Linear(3, 2) for _ in range(3)]
+    c = Consolidation(list(net.parameters()), 4, init=[list(o.parameters()) for o in others])
+    for row, o in zip(c.hidden, others):
+        assert torch.equal(row, flat(o).double()) and not torch.equal(row, flat(net).double())
+    assert torch.equal(c.live, flat(net)) and (c.distances() > 0).all()
+    assert torch.equal(Consolidation(list(nn.Linear(3, 2).parameters()), 4).distances(), torch.zeros(3,
+                                                                                          dtype=torch.float64))
+    with pytest.raises(ValueError):
+        Consolidation(list(net.parameters()), 4, init=[list(o.parameters()) for o in others[:2]])
+    with pytest.raises(ValueError):
+        Consolidation(list(net.parameters()), 4, init=[torch.zeros(5)] * 3)
+
+
+def test_authors_steady_push_and_matrix():
+    """The sweep without clip is linear: its matrix, applied to the rows, is one step (every mask open)."""
+    gen = torch.Generator().manual_seed(2)
+    p = torch.randn(7, dtype=torch.float64, generator=gen)
+    c = Consolidation([p], 9, recall_mask=False, init=[torch.randn(7, dtype=torch.float64, generator=gen)
+                                                         for _ in range(8)])
+    expected = c.matrix @ c.rows()
+    c.step()
+    torch.testing.assert_close(c.rows(), expected, rtol=1e-13, atol=1e-15)
+    # the capacities-weighted total changes only by the leak and by the recall/forward asymmetry of the sweep
+    assert (torch.diagonal(c.matrix) < 1).all() and (torch.diagonal(c.matrix) > 0.95).all()
+
+
+@pytest.mark.slow  # compiles (seconds), in process
+def test_authors_fused_step_equals_the_plain_step_clip_binding_or_not():
+    """fused=True on the authors' chain: the compiled sweep with its clip bound, and the plain sweep when the bound
+    says a clip might bind. Over 300 updates (masks opening), a huge push at update 150 and back at 151 (clips
+    bind, the fused step falls back), a state restored at 200, with and without backflow: the plain step's numbers."""
+    for K, backflow, exact in [(9, True, True), (5, False, True), (4, True, False)]:
+        gen = torch.Generator().manual_seed(K)
+        nets = [nn.Sequential(nn.Linear(7, 5), nn.Linear(5, 3)) for _ in range(2)]
+        nets[1].load_state_dict(nets[0].state_dict())
+        N = sum(p.numel() for p in nets[0].parameters())
+        init = [0.3 * torch.randn(N, generator=gen) for _ in range(K - 1)]
+        plain, fused = (Consolidation(list(net.parameters()), K, exact=exact, backflow=backflow, fused=f, init=init)
+                        for net, f in zip(nets, (False, True)))
+        for t in range(300):
+            if t == 200:
+                fused.load_state_dict(plain.state_dict())
+            push = torch.randn(N, generator=gen) * 1e-2 + {150: 1e3, 151: -1e3}.get(t, 0.0)  # a huge push and back
+            if t == 150:
+                assert fused.fallbacks == 0
+            for c in (plain, fused):
+                c.live.add_(push)
+                c.step()
+            if exact:
+                assert torch.equal(fused.rows(), plain.rows()), t
+            else:
+                torch.testing.assert_close(fused.rows(), plain.rows(), rtol=1e-5, atol=1e-6)
+        assert 1 <= fused.fallbacks <= 3, fused.fallbacks  # only at the huge push
+        assert torch.equal(fused.mask(), plain.mask()) and fused.mask()[:3].tolist() == [1.0] * 3  # T_1 = 40
