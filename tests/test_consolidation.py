@@ -608,7 +608,7 @@ def test_independent_init_sets_the_hidden_rows():
         Consolidation(list(net.parameters()), 4, init=[torch.zeros(5)] * 3)
 
 
-def test_authors_steady_push_and_matrix():
+def test_authors_step_is_its_matrix_without_clip():
     """The sweep without clip is linear: its matrix, applied to the rows, is one step (every mask open)."""
     gen = torch.Generator().manual_seed(2)
     p = torch.randn(7, dtype=torch.float64, generator=gen)
@@ -617,7 +617,6 @@ def test_authors_steady_push_and_matrix():
     expected = c.matrix @ c.rows()
     c.step()
     torch.testing.assert_close(c.rows(), expected, rtol=1e-13, atol=1e-15)
-    # the capacities-weighted total changes only by the leak and by the recall/forward asymmetry of the sweep
     assert (torch.diagonal(c.matrix) < 1).all() and (torch.diagonal(c.matrix) > 0.95).all()
 
 
@@ -649,3 +648,11 @@ def test_authors_fused_step_equals_the_plain_step_clip_binding_or_not():
                 torch.testing.assert_close(fused.rows(), plain.rows(), rtol=1e-5, atol=1e-6)
         assert 1 <= fused.fallbacks <= 3, fused.fallbacks  # only at the huge push
         assert torch.equal(fused.mask(), plain.mask()) and fused.mask()[:3].tolist() == [1.0] * 3  # T_1 = 40
+    # a clip that only a forward move reaches (every recall masked at n = 0): u_1 = u_2 = 100, u_3 = u_4 = 0, so
+    # u_3 moves toward u_2 by 0.0125 * 100 * sqrt(100) = 12.5: its bound must come through u_2's, not be measured
+    chains = [Consolidation([torch.full((100,), 100.0, dtype=torch.float64)], 4, fused=f,
+                            init=[torch.full((100,), 100.0), torch.zeros(100), torch.zeros(100)]) for f in (False, True)]
+    for c in chains:
+        c.step()
+    assert torch.equal(chains[1].rows(), chains[0].rows()) and chains[1].fallbacks == 1
+    assert torch.linalg.vector_norm(chains[0].hidden[1]).item() == pytest.approx(10.0, rel=1e-6)
