@@ -267,7 +267,8 @@ def test_state_dict_round_trip_is_bitwise_and_restores_the_live_params(exact):
         opt.step()
         c.step()
     sd = c.state_dict()
-    assert set(sd) == {"u", "num_variables", "g12", "c1", "lr", "update_step", "chain", "scaling", "recall_mask", "clip"}
+    assert set(sd) == {"u", "num_variables", "g12", "c1", "lr", "update_step", "chain", "scaling", "recall_mask",
+                       "clip"}
     assert sd["u"].dtype == torch.float64 and sd["u"].shape == (6, 26)
     assert torch.equal(sd["u"][0], flat(net).double())  # row 0: the live params, exactly
     if exact:  # the hidden rows use float64's extra bits
@@ -650,8 +651,9 @@ def test_authors_fused_step_equals_the_plain_step_clip_binding_or_not():
         assert torch.equal(fused.mask(), plain.mask()) and fused.mask()[:3].tolist() == [1.0] * 3  # T_1 = 40
     # a clip that only a forward move reaches (every recall masked at n = 0): u_1 = u_2 = 100, u_3 = u_4 = 0, so
     # u_3 moves toward u_2 by 0.0125 * 100 * sqrt(100) = 12.5: its bound must come through u_2's, not be measured
-    chains = [Consolidation([torch.full((100,), 100.0, dtype=torch.float64)], 4, fused=f,
-                            init=[torch.full((100,), 100.0), torch.zeros(100), torch.zeros(100)]) for f in (False, True)]
+    init = [torch.full((100,), 100.0), torch.zeros(100), torch.zeros(100)]
+    chains = [Consolidation([torch.full((100,), 100.0, dtype=torch.float64)], 4, fused=f, init=init)
+              for f in (False, True)]
     for c in chains:
         c.step()
     assert torch.equal(chains[1].rows(), chains[0].rows()) and chains[1].fallbacks == 1
