@@ -139,6 +139,16 @@ class Args:
     """capacity C_1 of u_1; C_k = c1 * 2^(k-1)"""
     consolidation_lr: float = 1.0
     """consolidation learning rate (scales every Euler step eta_k = lr / C_k; plain SGD-like, never Adam)"""
+    chain: Literal["authors", "paper"] = "authors"
+    """consolidation chain: the authors' code (default) or Appendix B's geometry (docs/consolidation.md)"""
+    capacity_scaling: float = 20.0
+    """authors' chain: the table's capacity scaling factor s; one flow g = 1/s, capacities c1^k, timescales s c1^k"""
+    recall_mask: bool = True
+    """authors' chain: no recall from u_{k+1} until the update count passes u_k's timescale (docs/consolidation.md)"""
+    consolidation_clip: float = 10.0
+    """authors' chain: each move of a variable is clipped to this L2 norm over the network (0: off)"""
+    independent_init: bool = True
+    """authors' chain: u_2..u_K start as independently initialised networks (else equal to u_1)"""
 
     # Evaluation (docs/fourrooms.md, "Metrics")
     eval_frequency: int = 100_000
@@ -161,7 +171,9 @@ def validate(args):
     positive = ["total_timesteps", "steps_per_task", "buffer_size", "n_step", "target_network_frequency", "batch_size",
                 "exploration_steps", "train_frequency", "feature_dim", "hidden_dim", "eval_frequency", "eval_steps",
                 "max_episode_steps", "good_episode_length", "learning_rate", "w_learning_rate"]
-    positive += ["g12", "c1", "consolidation_lr"]
+    positive += ["g12", "c1", "consolidation_lr", "capacity_scaling"]
+    if not args.consolidation_clip >= 0:
+        raise ValueError(f"--consolidation-clip must be >= 0 (0: off), got {args.consolidation_clip}")
     if args.num_consolidation_variables < 2:
         raise ValueError(f"--num-consolidation-variables must be >= 2, got {args.num_consolidation_variables}")
     for name in positive:
@@ -528,6 +540,7 @@ if __name__ == "__main__":
         if not (run_dir / "checkpoint.pt").is_file():
             fail(f"--resume {args.resume}: no checkpoint.pt in that folder")
         checkpoint = torch.load(run_dir / "checkpoint.pt", weights_only=False)
+        checkpoint["args"].setdefault("chain", "paper")  # saved before --chain: the paper chain
         args = Args(**{**checkpoint["args"], "progress": args.progress, "resume": args.resume})
     if args.total_timesteps is None:
         args.total_timesteps = len(args.tasks) * args.steps_per_task
@@ -585,8 +598,13 @@ if __name__ == "__main__":
         target_network = copy.deepcopy(sf_network)
         optimizer = torch.optim.Adam(sf_network.parameters(), lr=args.learning_rate,
                                      capturable=args.cudagraphs)  # Adam's step count on the GPU, for CUDA graphs
+        init = ([list(SFNetwork(obs_shape, n_actions, args.feature_dim, args.hidden_dim).parameters())
+                 for _ in range(args.num_consolidation_variables - 1)]
+                if args.chain == "authors" and args.independent_init else None)  # u_2..u_K: fresh nets
         consolidation = Consolidation(list(sf_network.parameters()), args.num_consolidation_variables, args.g12,
-                                      args.c1, args.consolidation_lr, fused=args.compile)  # after the deepcopy; not w
+                                      args.c1, args.consolidation_lr, fused=args.compile,  # after the deepcopy; not w
+                                      chain=args.chain, scaling=args.capacity_scaling, recall_mask=args.recall_mask,
+                                      clip=args.consolidation_clip, init=init)
         w = torch.rand(args.feature_dim, device=device)  # the authors' init: uniform [0, 1)^d, unit norm
         w = nn.Parameter(w / w.norm())
         w_optimizer = torch.optim.Adam([w], lr=args.w_learning_rate, capturable=args.cudagraphs)
@@ -601,7 +619,7 @@ if __name__ == "__main__":
 
         sizes = [f"obs {args.obs_size}x{args.obs_size}", f"feature {args.feature_dim}, hidden {args.hidden_dim}",
                  f"batch {args.batch_size}"]
-        sizes.append(f"K {args.num_consolidation_variables}")
+        sizes.append(f"K {args.num_consolidation_variables} ({args.chain} chain)")
         print(f"{args.exp_name}: {args.env_id}, drift {args.drift} ({args.severity}), seed {args.seed}, "
               f"device {device}, {', '.join(sizes)}, {args.total_timesteps} steps; run folder {run_dir}",
               file=sys.stderr, flush=True)

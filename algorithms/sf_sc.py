@@ -134,6 +134,16 @@ class Args:
     """capacity C_1 of u_1; C_k = c1 * 2^(k-1)"""
     consolidation_lr: float = 1.0
     """consolidation learning rate (scales every Euler step eta_k = lr / C_k; plain SGD-like, never Adam)"""
+    chain: Literal["authors", "paper"] = "authors"
+    """consolidation chain: the authors' code (default) or Appendix B's geometry (docs/consolidation.md)"""
+    capacity_scaling: float = 20.0
+    """authors' chain: the table's capacity scaling factor s; one flow g = 1/s, capacities c1^k, timescales s c1^k"""
+    recall_mask: bool = True
+    """authors' chain: no recall from u_{k+1} until the update count passes u_k's timescale (docs/consolidation.md)"""
+    consolidation_clip: float = 10.0
+    """authors' chain: each move of a variable is clipped to this L2 norm over the network (0: off)"""
+    independent_init: bool = True
+    """authors' chain: u_2..u_K start as independently initialised networks (else equal to u_1)"""
 
     # Evaluation
     eval_frequency: int = 10_000
@@ -162,7 +172,9 @@ def validate(args):
                 "policy_frequency", "eval_frequency", "eval_episodes", "learning_rate", "tau", "episodes_per_change"]
     positive += ["drift_period"] if args.drift_period is not None else []
     positive += ["feature_dim", "w_learning_rate", "w_train_frequency"]
-    positive += ["g12", "c1", "consolidation_lr"]
+    positive += ["g12", "c1", "consolidation_lr", "capacity_scaling"]
+    if not args.consolidation_clip >= 0:
+        raise ValueError(f"--consolidation-clip must be >= 0 (0: off), got {args.consolidation_clip}")
     if args.num_consolidation_variables < 2:
         raise ValueError(f"--num-consolidation-variables must be >= 2, got {args.num_consolidation_variables}")
     for name in positive:
@@ -427,6 +439,7 @@ if __name__ == "__main__":
         if not (run_dir / "checkpoint.pt").is_file():
             fail(f"--resume {args.resume}: no checkpoint.pt in that folder")
         checkpoint = torch.load(run_dir / "checkpoint.pt", weights_only=False)
+        checkpoint["args"].setdefault("chain", "paper")  # saved before --chain: the paper chain
         args = Args(**{**checkpoint["args"], "progress": args.progress, "resume": args.resume})
     if args.total_timesteps is None:
         args.total_timesteps = paper_budget(args.env_id)
@@ -491,9 +504,14 @@ if __name__ == "__main__":
                                  capturable=args.cudagraphs)  # Adam's step count on the GPU, for CUDA graphs
         actor_optimizer = optim.Adam(list(actor.parameters()), lr=args.learning_rate, capturable=args.cudagraphs)
         w_optimizer = optim.Adam([w], lr=args.w_learning_rate, capturable=args.cudagraphs)
+        init = ([list(SFNetwork(obs_dim, act_dim, args.feature_dim, args.hidden_dim).parameters())
+                 for _ in range(args.num_consolidation_variables - 1)]
+                if args.chain == "authors" and args.independent_init else None)  # u_2..u_K: fresh nets
         consolidation = Consolidation(list(sf.parameters()), args.num_consolidation_variables, args.g12, args.c1,
                                       args.consolidation_lr,  # the SF side, after the deepcopies; not w
-                                      fused=args.compile)  # --compile: the chain step as one compiled pass
+                                      fused=args.compile,  # --compile: the chain step as one compiled pass
+                                      chain=args.chain, scaling=args.capacity_scaling, recall_mask=args.recall_mask,
+                                      clip=args.consolidation_clip, init=init)
         rb = ReplayBuffer(args.buffer_size, obs_dim, act_dim, args.n_step, args.gamma, args.seed)
         stateful = dict(actor=actor, sf=sf, target_actor=target_actor, target_heads=target_heads,
                         q_optimizer=q_optimizer, actor_optimizer=actor_optimizer, w_optimizer=w_optimizer, rb=rb)
@@ -507,7 +525,7 @@ if __name__ == "__main__":
                 return actor(actor_input(torch.as_tensor(obs, device=device)[None], w)).cpu().numpy()[0]
 
         sizes = [f"hidden {args.hidden_dim}", f"batch {args.batch_size}"]
-        sizes.append(f"K {args.num_consolidation_variables}")
+        sizes.append(f"K {args.num_consolidation_variables} ({args.chain} chain)")
         print(f"{args.exp_name}: {args.env_id}, drift {args.drift} ({args.severity}), seed {args.seed}, "
               f"device {device}, {', '.join(sizes)}, {args.total_timesteps} steps; run folder {run_dir}",
               file=sys.stderr, flush=True)

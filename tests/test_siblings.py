@@ -11,7 +11,7 @@ from pathlib import Path
 import pytest
 
 ALGORITHMS = Path(__file__).resolve().parent.parent / "algorithms"
-MAX_CHANGED_LINES = 40
+MAX_CHANGED_LINES = 60  # the SC scripts: the chain, its flags for both geometries and the extra nets (~58 lines)
 EDITABLE = {  # (base, sibling): the base lines (by a piece of their text) that the sibling may edit [, its line limit]
     ("td3.py", "td3_sc.py"): ("def update_critics(", "= update_critics("),
     ("sf.py", "sf_sc.py"): ("def update_sf(", "= update_sf("),
