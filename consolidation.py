@@ -186,7 +186,7 @@ class Consolidation:
             self._recall = [flow / caps[1] * lr * backflow] + [flow / caps[i + 1] * lr for i in range(1, K - 1)]
             self._forward = [flow / caps[i] * lr for i in range(1, K)]
             self._leak = flow / caps[K] * lr
-            matrix = self._sweep_matrix([1.0] * K)
+            matrix = self.step_matrix()
             L = matrix - torch.eye(K, dtype=torch.float64)
         self.L, self.matrix = L.to(device), matrix.to(device)  # I + L, for readers and tests
         if chain == "paper":
@@ -220,9 +220,13 @@ class Consolidation:
             if chain == "authors" and self.clip:
                 self._sq_distances, self._sq_distance = compiled(fused_sq_distances), compiled(fused_sq_distance)
 
-    def _sweep_matrix(self, m):
-        """(K, K) float64: the authors' sweep without clip as a matrix, with recall masks m (m[0] unused)."""
+    def step_matrix(self, m=None):
+        """(K, K) float64 CPU: one step without clip as a matrix, U <- M U, for the recall mask m ((K,) of 0/1;
+        default every recall open). The paper chain's is I + L whatever m."""
         K = self.num_variables
+        if self.chain == "paper":
+            return torch.eye(K, dtype=torch.float64) + self.L.cpu()
+        m = [1.0] * K if m is None else [float(v) for v in m]
         M = torch.eye(K, dtype=torch.float64)
 
         def move(i, j, a):  # row i <- row i + a (row j - row i) (j None: toward 0), on the current rows

@@ -1,16 +1,18 @@
 """How much does synaptic consolidation cost? (docs/consolidation.md; the paper reports SC as the slowest method.)
 
-(a) Consolidation.step at K = 3, 6, 9 on the paper-size SF side of SF+SC for humanoid, timed side by side
-    (interleaved reps) with one plain copy of the chain's storage (the float64 rows u_2..u_K and the live fp32
-    u_1, into a second buffer), with the fused step (Consolidation(..., fused=True): one compiled in-place pass,
-    the scripts' --compile) and with the step of Consolidation(..., exact=False), the all-fp32 chain used before
-    (same four vectorised ops on fp32 rows; it rounds the slow rows' updates away). Target: fused <= 1.5x a copy.
-    For scale, one Adam update of the same parameters on a batch of 256 ("update"). Printed: the statistic over
-    the reps and, for the ratios, their spread over 5 equal blocks of the reps.
+(a) Consolidation.step of both chains at K = 3, 6, 9 on the paper-size SF side of SF+SC for humanoid (N =
+    2,255,902), timed side by side (interleaved reps) with one plain copy of the chain's storage (the float64 rows
+    u_2..u_K and the live fp32 u_1, into a second buffer): the paper chain (chain="paper": plain, fused, and
+    exact=False, the all-fp32 chain used before) and the authors' chain (chain="authors", the default: the plain
+    move-by-move sweep with its clip, and the fused one, whose clip is checked by bounds; independently initialised
+    hidden rows, as the scripts). fused = Consolidation(..., fused=True), one compiled in-place pass, the scripts'
+    --compile. Target: fused <= 1.5x a copy, both chains. For scale, one Adam update of the same parameters on a
+    batch of 256 ("update"). Printed: the statistic over the reps and, for the ratios, their spread over 5 equal
+    blocks of the reps.
 (b) SPS of sf_sc.py against sf.py at K = 3, 6, 9, both plain or both with --compile (--skip-sps leaves it out).
 
     python benchmarks/consolidation_overhead.py [--reps 50] [--device cpu|cuda] [--stat median|min] [--threads T]
-                                                [--skip-sps] [--sps-reps 5] [--compile]
+                                                [--ks 3 6 9] [--skip-sps] [--sps-reps 5] [--compile]
 """
 import argparse
 import os
@@ -46,12 +48,20 @@ def timed(fn, device):
     return time.perf_counter() - t0
 
 
+STEPS = ("paper", "paper fused", "paper fp32", "authors", "authors fused")
+
+
 def step_vs_copy(K, reps, device):
-    """N, and per function (step, fused step, fp32 step, copy, update) the list of its timed seconds."""
+    """N, and per function (the STEPS, copy, update) the list of its timed seconds."""
     net = sf_side(device)  # on its final device before Consolidation (the params become views of its buffer)
-    cons = Consolidation(list(net.parameters()), num_variables=K)
-    fused = Consolidation(list(sf_side(device).parameters()), num_variables=K, fused=True)
-    fp32 = Consolidation(list(sf_side(device).parameters()), num_variables=K, exact=False)
+    chains = []
+    for name in STEPS:
+        params = list((net if not chains else sf_side(device)).parameters())
+        kw = dict(chain=name.split()[0], fused="fused" in name, exact="fp32" not in name)
+        if kw["chain"] == "authors":  # independently initialised hidden rows, as the scripts
+            kw["init"] = [list(sf_side(device).parameters()) for _ in range(K - 1)]
+        chains.append(Consolidation(params, num_variables=K, **kw))
+    cons = chains[0]
     src = (cons.hidden.clone(), cons.live.clone())
     dst = tuple(torch.empty_like(t) for t in src)
 
@@ -68,14 +78,15 @@ def step_vs_copy(K, reps, device):
         sum(head(h).square().mean() for head in net[1:]).backward()
         opt.step()
 
-    fns = (cons.step, fused.step, fp32.step, copy, update)
-    for _ in range(3):  # warm up allocator / kernels (the fused step compiles at its first call)
+    fns = (*(c.step for c in chains), copy, update)
+    for _ in range(3):  # warm up allocator / kernels (the fused steps compile at their first call)
         for fn in fns:
             fn()
     times = [[] for _ in fns]
     for _ in range(reps):  # interleaved so all see the same machine load
         for t, fn in zip(times, fns):
             t.append(timed(fn, device))
+    assert chains[-1].fallbacks == 0  # the authors' fused step never fell back to the plain sweep here
     return cons.live.numel(), times
 
 
@@ -131,6 +142,7 @@ def main():
     parser.add_argument("--stat", choices=("median", "min"), default="median",
                         help="statistic over the reps (min: the machine's least disturbed rep, on a shared machine)")
     parser.add_argument("--threads", type=int, default=None, help="torch CPU threads (default: torch's own)")
+    parser.add_argument("--ks", type=int, nargs="+", default=[3, 6, 9], help="chain lengths K of part (a)")
     parser.add_argument("--skip-sps", action=argparse.BooleanOptionalAction, default=False,
                         help="skip part (b), the SPS comparison of sf_sc.py against sf.py")
     parser.add_argument("--sps-reps", type=int, default=5, help="interleaved rounds of part (b)")
@@ -141,22 +153,26 @@ def main():
     if args.threads:
         torch.set_num_threads(args.threads)
     stat = {"median": statistics.median, "min": min}[args.stat]
-    print(f"(a) Consolidation.step (u_2..u_K in float64), plain and fused, vs one copy of its storage and vs "
-          f"exact=False (fp32); device={device}, threads={torch.get_num_threads()}, {args.stat} of {args.reps} reps; "
+    print(f"(a) Consolidation.step of both chains (u_2..u_K in float64), plain and fused, vs one copy of the chain's "
+          f"storage; device={device}, threads={torch.get_num_threads()}, {args.stat} of {args.reps} reps; "
           f"[min..max] over 5 blocks of the reps")
-    print(f"{'K':>2} {'N':>9} {'step ms':>8} {'fused ms':>8} {'fp32 ms':>8} {'copy ms':>8} {'update ms':>9} "
-          f"{'step/copy':>18} {'fused/copy':>18} {'step/fp32':>9} {'step/update':>11}")
-    fused_ratios = {}
-    for K in (3, 6, 9):
-        N, (t_step, t_fused, t_fp32, t_copy, t_update) = step_vs_copy(K, args.reps, device)
-        s_step, s_fused, s_fp32, s_copy, s_update = (stat(t) for t in (t_step, t_fused, t_fp32, t_copy, t_update))
-        fused_ratios[K] = s_fused / s_copy
-        (lo_s, hi_s), (lo_f, hi_f) = spread(t_step, t_copy, stat), spread(t_fused, t_copy, stat)
-        print(f"{K:>2} {N:>9} {s_step * 1e3:>8.2f} {s_fused * 1e3:>8.2f} {s_fp32 * 1e3:>8.2f} {s_copy * 1e3:>8.2f} "
-              f"{s_update * 1e3:>9.2f} {s_step / s_copy:>5.2f}x [{lo_s:.2f}..{hi_s:.2f}] "
-              f"{fused_ratios[K]:>5.2f}x [{lo_f:.2f}..{hi_f:.2f}] {s_step / s_fp32:>8.2f}x {s_step / s_update:>10.2f}x")
-    print("fused/copy:", ", ".join(f"K={K}: {r:.2f}x" for K, r in fused_ratios.items()),
-          "(target <= 1.5x: met)" if max(fused_ratios.values()) <= 1.5 else "(ABOVE the 1.5x target)")
+    names = [*STEPS, "copy", "update"]
+    print(f"{'K':>2} {'N':>9} " + " ".join(f"{n + ' ms':>18}" for n in names))
+    ratios = {}
+    for K in args.ks:
+        N, times = step_vs_copy(K, args.reps, device)
+        stats = [stat(t) for t in times]
+        print(f"{K:>2} {N:>9} " + " ".join(f"{v * 1e3:>18.2f}" for v in stats))
+        t_copy = times[len(STEPS)]
+        for name, t, v in zip(STEPS, times, stats):
+            lo, hi = spread(t, t_copy, stat)
+            ratios[K, name] = v / stats[len(STEPS)]
+            print(f"     {name + ' / copy':>20s} {ratios[K, name]:6.2f}x [{lo:.2f}..{hi:.2f}]   "
+                  f"/ update {v / stats[-1]:6.2f}x")
+    for name in ("paper fused", "authors fused"):
+        worst = max(ratios[K, name] for K in args.ks)
+        print(f"{name} / copy:", ", ".join(f"K={K}: {ratios[K, name]:.2f}x" for K in args.ks),
+              "(target <= 1.5x: met)" if worst <= 1.5 else "(ABOVE the 1.5x target)")
     if not args.skip_sps:
         sps_ratio(device=device, reps=args.sps_reps, compile=args.compile)
 
