@@ -114,10 +114,6 @@ def compiled(fn):
     return torch.compile(fn)
 
 
-def compiled_fused_step():
-    return compiled(fused_step)
-
-
 class Consolidation:
     """The chain u_1..u_K over `params`, flattened in parameter order (N entries per variable).
 
