@@ -554,7 +554,7 @@ def test_sc_checkpoint_holds_the_chain_of_exactly_the_right_params(uninterrupted
     ("td3", ["--total-timesteps=-5"], "error: --total-timesteps must be > 0, got -5"),
     ("sf", ["--batch-size", "64", "--buffer-size", "32"], "error: --batch-size (64) must be <= --buffer-size (32)"),
     ("td3_sc", ["--num-consolidation-variables", "1"], "error: --num-consolidation-variables must be >= 2, got 1"),
-    ("sf_sc", ["--consolidation-clip", "-1"], "error: --consolidation-clip must be >= 0 (0: off), got -1.0"),
+    ("td3_sc", ["--consolidation-clip", "-1"], "error: --consolidation-clip must be >= 0 (0: off), got -1.0"),
     ("sf", ["--w-train-frequency", "3"], "error: --w-train-frequency (3) must be a multiple of --train-frequency"),
     ("td3", ["--resume", "no/such/run"], "error: --resume no/such/run: no checkpoint.pt in that folder"),
     ("td3", ["--drift", "sideways"], "invalid choice 'sideways' for argument '--drift'"),  # tyro: the choices
