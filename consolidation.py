@@ -131,6 +131,8 @@ class Consolidation:
     L, matrix    (K, K) float64 on the params' device: the step is U <- matrix U = U + L U (authors: the
                  sweep without clip, every mask open)
     fused        whether step() runs the compiled single pass
+    fallbacks    authors' fused steps that ran the plain sweep because a clip might have bound
+    step_matrix  (m) -> (K, K): one step without clip as a matrix, for the recall mask m
     """
 
     def __init__(self, params, num_variables=9, g12=0.125, c1=2.0, lr=1.0, exact=True, backflow=True, fused=False,
