@@ -105,7 +105,7 @@ def main():
         for k in range(K):
             axes[0, col].semilogx(times, step[:, k], color=colors[k], label=f"u_{k + 1}")
             axes[1, col].plot(np.arange(PUSH_UPDATES + 1), steady[:, k], color=colors[k], label=f"u_{k + 1}")
-        axes[1, col].plot([0, PUSH_UPDATES], [0, PUSH * PUSH_UPDATES], "k--", lw=1, label="unchained")
+        axes[1, col].plot(PUSH * np.arange(PUSH_UPDATES + 1), "k--", lw=1, label="unchained")
         axes[0, col].set_title(f"{name} chain, K = 9: u_1 held at 1 from update 0")
         axes[1, col].set_title(f"{name} chain, K = 9: u_1 pushed by 1e-4 per update")
         axes[1, col].set_xlabel("updates")
