@@ -1,6 +1,8 @@
 """Tests for consolidation.py (paper Section 4, Eqs. 12-14; docs/consolidation.md)."""
 import copy
+import functools
 import io
+import math
 import os
 import sys
 
@@ -11,6 +13,8 @@ import torch.nn as nn
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 from consolidation import Consolidation  # noqa: E402
+
+Paper = functools.partial(Consolidation, chain="paper")  # the tests written for Appendix B's chain
 
 
 def flat(net):
@@ -39,7 +43,7 @@ class ReferenceChain:
 def test_step_matches_hand_computed_euler_step_k3():
     # C = (2, 4, 8), g = (0.125, 0.0625, 0.03125), eta = (0.5, 0.25, 0.125); u_1 = the live param [1, 0].
     p = torch.tensor([1.0, 0.0])
-    c = Consolidation([p], num_variables=3)
+    c = Paper([p], num_variables=3)
     c.hidden[0] = torch.tensor([0.0, 2.0])  # u_2
     c.hidden[1] = torch.tensor([4.0, -8.0])  # u_3
     c.step()
@@ -59,7 +63,7 @@ def test_no_backflow_leaves_u1_to_its_gradient_and_moves_u2_to_uK_as_before():
     # The K = 3 example above with backflow=False: row 0 of L is zero, so Eq. 12 loses its pull of u_2 on u_1;
     # u_2 (forward flow from u_1, backflow from u_3) and u_3 (leak) take the same values as with backflow.
     p = torch.tensor([1.0, 0.0])
-    c = Consolidation([p], num_variables=3, backflow=False)
+    c = Paper([p], num_variables=3, backflow=False)
     c.hidden[0] = torch.tensor([0.0, 2.0])  # u_2
     c.hidden[1] = torch.tensor([4.0, -8.0])  # u_3
     c.step()
@@ -68,14 +72,14 @@ def test_no_backflow_leaves_u1_to_its_gradient_and_moves_u2_to_uK_as_before():
     expected = torch.tensor([[1.0, 0.0], [0.09375, 1.78125], [3.953125, -7.890625]], dtype=torch.float64)
     assert torch.equal(c.rows(), expected) and torch.equal(p, expected[0].float())
     assert torch.equal(c.L[0], torch.zeros(3, dtype=torch.float64))
-    assert torch.equal(c.L[1:], Consolidation([torch.zeros(2)], num_variables=3).L[1:])  # rows 2..K unchanged
+    assert torch.equal(c.L[1:], Paper([torch.zeros(2)], num_variables=3).L[1:])  # rows 2..K unchanged
     p.add_(0.5)  # a gradient step of u_1: the chain step keeps it bitwise, the slow rows follow it
     c.step()
     assert torch.equal(p, torch.tensor([1.5, 0.5])) and c.hidden[0, 0] > 0.09375
 
 
 def test_matrix_is_tridiagonal_with_paper_rates_and_lr_scaling():
-    c = Consolidation([torch.zeros(2)], num_variables=3)
+    c = Paper([torch.zeros(2)], num_variables=3)
     assert torch.equal(c.C, torch.tensor([2.0, 4.0, 8.0], dtype=torch.float64))
     assert torch.equal(c.g, torch.tensor([0.125, 0.0625, 0.03125], dtype=torch.float64))
     expected_L = torch.tensor([
@@ -86,10 +90,10 @@ def test_matrix_is_tridiagonal_with_paper_rates_and_lr_scaling():
     assert c.L.dtype == c.matrix.dtype == torch.float64  # the step runs in float64 whatever the params' dtype
     assert torch.equal(c.L, expected_L)
     assert torch.equal(c.matrix, torch.eye(3, dtype=torch.float64) + expected_L)
-    half = Consolidation([torch.zeros(2)], num_variables=3, lr=0.5)
+    half = Paper([torch.zeros(2)], num_variables=3, lr=0.5)
     assert torch.equal(half.L, 0.5 * expected_L)
 
-    c9 = Consolidation([torch.zeros(1)], num_variables=9)
+    c9 = Paper([torch.zeros(1)], num_variables=9)
     M = c9.matrix
     zeros = torch.zeros(9, 9, dtype=torch.float64)
     assert torch.equal(torch.triu(M, 2), zeros) and torch.equal(torch.tril(M, -2), zeros)
@@ -109,7 +113,7 @@ def test_100k_steps_at_k9_match_an_exact_float64_chain():
     w0 = torch.rand(N, generator=gen) * 0.2 - 0.1
     pushes = torch.randn(T, N, generator=gen) * 1e-4
     p = w0.clone()
-    c = Consolidation([p], num_variables=K)
+    c = Paper([p], num_variables=K)
     ref = ReferenceChain(np.tile(w0.numpy(), (K, 1)))
     start, ref_start = c.rows().numpy(), ref.r.copy()
     for push, push64 in zip(pushes.unbind(), pushes.double().numpy()):
@@ -131,7 +135,7 @@ def test_slow_rows_keep_sub_fp32_ulp_pulls():
     gen = torch.Generator().manual_seed(1)
     w0 = torch.rand(64, generator=gen) * 0.2 - 0.1
     p = w0.clone()
-    c = Consolidation([p], num_variables=K)
+    c = Paper([p], num_variables=K)
     ref = ReferenceChain(np.tile(w0.numpy(), (K, 1)))
     start, ref_start = c.rows().numpy(), ref.r.copy()
     for _ in range(100):
@@ -154,7 +158,7 @@ def test_exact_false_is_the_all_fp32_chain():
     gen = torch.Generator().manual_seed(1)
     w0 = torch.rand(64, generator=gen) * 0.2 - 0.1
     p = w0.clone()
-    c = Consolidation([p], num_variables=K, exact=False)
+    c = Paper([p], num_variables=K, exact=False)
     assert c.hidden.dtype == torch.float32 and c.rows().dtype == c.distances().dtype == torch.float64
     U = w0.expand(K, -1).clone()  # the old all-fp32 block, row 0 = u_1
     diag, lower, upper = (torch.diagonal(c.L, d).float()[:, None] for d in (0, -1, 1))
@@ -180,9 +184,9 @@ def test_gradient_step_on_live_params_is_seen_as_u1_half(opt_name, optimizer_fir
         lambda: torch.optim.Adam(net.parameters(), lr=0.01))
     if optimizer_first:
         opt = make_opt()
-        c = Consolidation(list(net.parameters()), num_variables=4)
+        c = Paper(list(net.parameters()), num_variables=4)
     else:
-        c = Consolidation(list(net.parameters()), num_variables=4)
+        c = Paper(list(net.parameters()), num_variables=4)
         opt = make_opt()
     x, y = torch.randn(16, 3), torch.randn(16, 2)
     for _ in range(3):
@@ -203,7 +207,7 @@ def test_gradient_step_on_live_params_is_seen_as_u1_half(opt_name, optimizer_fir
 def test_step_input_reaches_slower_variables_later_and_smaller():
     K = 6
     p = torch.zeros(1)
-    c = Consolidation([p], num_variables=K)
+    c = Paper([p], num_variables=K)
     hist = []
     for _ in range(1500):
         p.fill_(1.0)  # hold u_1^{t+1/2} = 1 (a step input), everything else starts at 0
@@ -219,7 +223,7 @@ def test_step_input_steady_state_k3():
     # held u_1 = 1: steady flow J through g_12, g_23 and the leak g_34: u_k = J sum_{j>=k} 1/g_j,
     # 1/g = (8, 16, 32) -> u_2 = 48/56 = 6/7, u_3 = 32/56 = 4/7.
     p = torch.zeros(1, dtype=torch.float64)
-    c = Consolidation([p], num_variables=3)
+    c = Paper([p], num_variables=3)
     for _ in range(8000):
         p.fill_(1.0)
         c.step()
@@ -229,7 +233,7 @@ def test_step_input_steady_state_k3():
 
 def test_leak_drains_the_chain_monotonically():
     p = torch.ones(1)
-    c = Consolidation([p], num_variables=3)  # all variables start at 1, nothing drives u_1
+    c = Paper([p], num_variables=3)  # all variables start at 1, nothing drives u_1
     totals = []
     for _ in range(5000):
         c.step()
@@ -243,7 +247,7 @@ def test_only_the_leak_changes_the_capacity_weighted_total():
     torch.manual_seed(0)
     for K, lr in ((3, 1.0), (9, 1.0), (9, 0.5)):
         p = torch.randn(5, dtype=torch.float64)
-        c = Consolidation([p], num_variables=K, lr=lr)
+        c = Paper([p], num_variables=K, lr=lr)
         c.hidden[:] = torch.randn(K - 1, 5, dtype=torch.float64)
         for _ in range(10):
             total_before, uK = c.C @ c.rows(), c.hidden[-1].clone()
@@ -255,7 +259,7 @@ def test_only_the_leak_changes_the_capacity_weighted_total():
 def test_state_dict_round_trip_is_bitwise_and_restores_the_live_params(exact):
     torch.manual_seed(0)
     net = nn.Sequential(nn.Linear(3, 4), nn.ReLU(), nn.Linear(4, 2))
-    c = Consolidation(list(net.parameters()), num_variables=6, exact=exact)
+    c = Paper(list(net.parameters()), num_variables=6, exact=exact)
     opt = torch.optim.SGD(net.parameters(), lr=0.1)
     for _ in range(5):
         opt.zero_grad()
@@ -263,7 +267,8 @@ def test_state_dict_round_trip_is_bitwise_and_restores_the_live_params(exact):
         opt.step()
         c.step()
     sd = c.state_dict()
-    assert set(sd) == {"u", "num_variables", "g12", "c1", "lr"}
+    assert set(sd) == {"u", "num_variables", "g12", "c1", "lr", "update_step", "chain", "scaling", "recall_mask",
+                       "clip"}
     assert sd["u"].dtype == torch.float64 and sd["u"].shape == (6, 26)
     assert torch.equal(sd["u"][0], flat(net).double())  # row 0: the live params, exactly
     if exact:  # the hidden rows use float64's extra bits
@@ -275,7 +280,7 @@ def test_state_dict_round_trip_is_bitwise_and_restores_the_live_params(exact):
     assert not torch.equal(sd["u"], c.rows())
 
     net2 = nn.Sequential(nn.Linear(3, 4), nn.ReLU(), nn.Linear(4, 2))
-    c2 = Consolidation(list(net2.parameters()), num_variables=6, exact=exact)
+    c2 = Paper(list(net2.parameters()), num_variables=6, exact=exact)
     assert not torch.equal(flat(net2), flat(net))
     c2.load_state_dict(torch.load(buf, weights_only=True))
     assert torch.equal(c2.rows(), sd["u"])  # bitwise, hidden rows included
@@ -284,13 +289,13 @@ def test_state_dict_round_trip_is_bitwise_and_restores_the_live_params(exact):
     c2.step()  # and still linked: the step moves the live params
     assert not torch.equal(flat(net2), sd["u"][0].float())
     with pytest.raises(ValueError):
-        Consolidation([torch.zeros(3)], num_variables=3).load_state_dict(sd)
+        Paper([torch.zeros(3)], num_variables=3).load_state_dict(sd)
 
 
 def test_net_state_dict_holds_only_the_live_params():
     # torch.save stores a view's whole storage: the live params must not be views into the (K, N) chain
     net = nn.Sequential(nn.Linear(64, 64), nn.Linear(64, 64))
-    c = Consolidation(list(net.parameters()), num_variables=9)
+    c = Paper(list(net.parameters()), num_variables=9)
     c.step()
     nbytes = 4 * c.live.numel()
     buf = io.BytesIO()
@@ -304,7 +309,7 @@ def test_net_state_dict_holds_only_the_live_params():
 def test_net_load_state_dict_and_deepcopy_keep_working():
     torch.manual_seed(0)
     net, other = nn.Linear(3, 2), nn.Linear(3, 2)
-    c = Consolidation(list(net.parameters()), num_variables=3)
+    c = Paper(list(net.parameters()), num_variables=3)
     net.load_state_dict(other.state_dict())  # in-place copy into the views
     assert torch.equal(c.live, flat(other)) and torch.equal(c.rows()[0], flat(other).double())
     target = copy.deepcopy(net)  # a target net gets its own storage
@@ -319,7 +324,7 @@ def test_net_load_state_dict_and_deepcopy_keep_working():
 @pytest.mark.parametrize("K", [3, 6, 9])
 def test_shapes(K):
     net = nn.Linear(4, 3)
-    c = Consolidation(list(net.parameters()), num_variables=K)
+    c = Paper(list(net.parameters()), num_variables=K)
     assert c.rows().shape == (K, 15) and c.rows().dtype == torch.float64
     assert c.hidden.shape == (K - 1, 15) and c.hidden.dtype == torch.float64
     assert c.live.shape == (15,) and c.live.dtype == torch.float32
@@ -339,17 +344,17 @@ def test_shapes(K):
                                     dict(lr=0.0), dict(lr=-1.0)])
 def test_invalid_args_raise(kwargs):
     with pytest.raises(ValueError):
-        Consolidation([torch.zeros(2)], **kwargs)
+        Paper([torch.zeros(2)], **kwargs)
 
 
 def test_empty_or_mixed_params_raise():
     with pytest.raises(ValueError):
-        Consolidation([])
+        Paper([])
     with pytest.raises(ValueError):
-        Consolidation([torch.zeros(2), torch.zeros(2, dtype=torch.float64)])
+        Paper([torch.zeros(2), torch.zeros(2, dtype=torch.float64)])
     shared = torch.zeros(2)
     with pytest.raises(ValueError):
-        Consolidation([shared, shared])
+        Paper([shared, shared])
 
 
 def test_multiple_params_rows_follow_parameter_order():
@@ -357,7 +362,7 @@ def test_multiple_params_rows_follow_parameter_order():
     net = nn.Sequential(nn.Linear(3, 4), nn.Tanh(), nn.Linear(4, 2))
     params = list(net.parameters())
     init = [p.detach().clone() for p in params]
-    c = Consolidation(params, num_variables=3)
+    c = Paper(params, num_variables=3)
     assert c.rows().shape == (3, 12 + 4 + 8 + 2)
     offsets = [0, 12, 16, 24, 26]
     for k in range(3):
@@ -377,8 +382,8 @@ def test_cuda_matches_cpu():
     torch.manual_seed(0)
     net = nn.Sequential(nn.Linear(5, 8), nn.ReLU(), nn.Linear(8, 3))
     net_gpu = copy.deepcopy(net).cuda()
-    c_cpu = Consolidation(list(net.parameters()), num_variables=9)
-    c_gpu = Consolidation(list(net_gpu.parameters()), num_variables=9)
+    c_cpu = Paper(list(net.parameters()), num_variables=9)
+    c_gpu = Paper(list(net_gpu.parameters()), num_variables=9)
     assert c_gpu.hidden.is_cuda and c_gpu.live.is_cuda and c_gpu.matrix.is_cuda
     for c in (c_cpu, c_gpu):
         c.hidden[:] = torch.linspace(-1, 1, c.hidden.shape[1], dtype=torch.float64, device=c.hidden.device)
@@ -398,7 +403,7 @@ def test_fused_step_equals_the_plain_step_and_runs_inside_a_compiled_update():
     for K, exact, backflow in [(9, True, True), (9, True, False), (3, False, True)]:
         nets = [nn.Sequential(nn.Linear(7, 5), nn.Linear(5, 3)) for _ in range(2)]
         nets[1].load_state_dict(nets[0].state_dict())
-        plain, fused = (Consolidation(list(net.parameters()), K, exact=exact, backflow=backflow, fused=f)
+        plain, fused = (Paper(list(net.parameters()), K, exact=exact, backflow=backflow, fused=f)
                         for net, f in zip(nets, (False, True)))
         version = fused.hidden._version
         for t in range(300):
@@ -417,7 +422,7 @@ def test_fused_step_equals_the_plain_step_and_runs_inside_a_compiled_update():
 
     nets = [nn.Linear(4, 3) for _ in range(2)]
     nets[1].load_state_dict(nets[0].state_dict())
-    chains = [Consolidation(list(net.parameters()), 3, fused=f) for net, f in zip(nets, (False, True))]
+    chains = [Paper(list(net.parameters()), 3, fused=f) for net, f in zip(nets, (False, True))]
     opts = [torch.optim.SGD(net.parameters(), lr=0.1) for net in nets]
 
     def update(net, opt, cons, x):  # the SC scripts' shape: a gradient step, then the chain step
@@ -435,3 +440,221 @@ def test_fused_step_equals_the_plain_step_and_runs_inside_a_compiled_update():
         compiled(nets[1], opts[1], chains[1], x)
     torch.testing.assert_close(chains[1].rows(), chains[0].rows(), rtol=1e-6, atol=1e-7)
     assert not torch.equal(chains[0].rows()[0], chains[0].rows()[1])
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# The authors' chain (chain="authors", the default; docs/consolidation.md)
+# ---------------------------------------------------------------------------------------------------------------
+def authors_sweep(r, n, c1=2.0, s=20.0, lr=1.0, masks=True, clip=10.0, backflow=True):
+    """One update of the authors' chain, written from its description, in float64 numpy on r (K, N), in place:
+    beakers 0..K-1, capacities 1, c1, c1^2, ..., c1^K (the last for the leak), one flow 1/s; timescale of beaker
+    i = ceil(20 c_i); the recall from beaker i+1 into beaker i waits until the update count n passes it."""
+    K = r.shape[0]
+    cap = [1.0] + [c1**i for i in range(1, K + 1)]
+    g = 1.0 / s
+
+    def recall_open(i):  # from beaker i+1 into beaker i
+        return not masks or math.ceil(cap[i] / (g * lr)) < n
+
+    def move(i, target, a):
+        d = (target - r[i]) * a
+        if clip:
+            d = d * min(1.0, clip / (np.sqrt(np.sum(d * d)) + 1e-6))
+        r[i] += d
+
+    if backflow and recall_open(0):
+        move(0, r[1], g / cap[1] * lr)
+    for i in range(1, K):
+        move(i, r[i - 1], g / cap[i] * lr)  # r[i - 1] is already this update's value
+        if i < K - 1:
+            if recall_open(i):
+                move(i, r[i + 1], g / cap[i + 1] * lr)  # r[i + 1] not yet
+        else:
+            move(i, 0.0, g / cap[K] * lr)  # the leak
+
+
+def run_both(K, steps, push, seed=0, init_scale=0.3, **kw):
+    """The chain on a small net and the reference above, driven by the same fp32 pushes of u_1 (an optimizer's
+    steps), from independently drawn hidden rows. Returns (chain, reference rows, live fp32 of the reference)."""
+    gen = torch.Generator().manual_seed(seed)
+    net = nn.Sequential(nn.Linear(4, 5), nn.Tanh(), nn.Linear(5, 3))
+    N = sum(p.numel() for p in net.parameters())
+    init = [init_scale * torch.randn(N, generator=gen, dtype=torch.float64) for _ in range(K - 1)]
+    names = dict(c1="c1", s="scaling", lr="lr", masks="recall_mask", clip="clip", backflow="backflow")
+    c = Consolidation(list(net.parameters()), K, init=init, **{names[k]: v for k, v in kw.items()})
+    live32 = flat(net).numpy().copy()
+    r = np.stack([live32.astype(np.float64)] + [t.numpy() for t in init])
+    for n in range(steps):
+        p = (torch.randn(N, generator=gen) * push).numpy()
+        with torch.no_grad():
+            c.live.add_(torch.from_numpy(p))
+        live32 = live32 + p  # the same fp32 add
+        r[0] = live32.astype(np.float64)
+        authors_sweep(r, n, **kw)
+        live32 = r[0].astype(np.float32)
+        c.step()
+    return c, r, live32
+
+
+@pytest.mark.parametrize("K, kw", [(9, {}), (4, dict(backflow=False)), (5, dict(c1=3.0, s=10.0, lr=0.5)),
+                                   (6, dict(masks=False, clip=None))])
+def test_authors_chain_matches_its_reference_over_thousands_of_steps(K, kw):
+    """3,000 updates with random pushes of u_1 between them (every mask opens at K = 9: T_7 = 2,560): bitwise
+    the reference sweep, hidden rows and live params (no clip binds here)."""
+    c, r, live32 = run_both(K, 3000, 1e-2, **kw)
+    assert c.update_step == 3000 and c.mask().tolist() == [1.0] * K
+    assert np.array_equal(c.hidden.numpy(), r[1:]) and np.array_equal(c.live.numpy(), live32)
+    assert (np.abs(np.diff(r, axis=0)).max(axis=1) > 1e-4).all()  # the rows still differ (independent init)
+
+
+def test_authors_timescales_and_masks_switch_on_exactly_at_them():
+    c = Consolidation([torch.zeros(3)], 9)
+    # T_i = ceil(c_i / (g lr)) = 20 c_i, c_i = 1, 2, 4, ..., 256
+    assert c.timescales.tolist() == [20, 40, 80, 160, 320, 640, 1280, 2560, 5120]
+    assert c.C.tolist() == [1, 2, 4, 8, 16, 32, 64, 128, 256] and c.C_leak == 512
+    opens = {}
+    for n in range(2600):
+        assert c.update_step == n
+        m = c.mask().tolist()
+        for k in range(1, 9):
+            if m[k] and k not in opens:
+                opens[k] = n
+        assert m[0] == 1.0 and all(a >= b for a, b in zip(m, m[1:]))  # faster variables open first
+        c.step()
+    # mask_k = [T_{k-1} < n]: the first update to recall from variable k is n = T_{k-1} + 1
+    assert opens == {k: 20 * 2 ** (k - 1) + 1 for k in range(1, 9)}
+    assert Consolidation([torch.zeros(3)], 9, recall_mask=False).mask().tolist() == [1.0] * 9
+    assert Paper([torch.zeros(3)], 9).mask().tolist() == [1.0] * 9
+
+
+def test_authors_recall_into_u1_starts_at_update_21():
+    """Behaviour of the mask on u_1: with u_2 away from u_1, no pull until the update count passes T_0 = 20."""
+    p = torch.zeros(2)
+    c = Consolidation([p], 3, init=[torch.ones(2), torch.ones(2)])
+    for n in range(21):  # n = 0..20: mask_1 = [20 < n] = 0
+        c.step()
+        assert torch.equal(p, torch.zeros(2)), n
+    c.step()  # n = 21: p += (u_2 - p) g / c_1 with u_2 = 0.975^21 (21 forward moves toward u_1 = 0, no recall)
+    assert p.tolist() == [pytest.approx(0.025 * 0.975**21, rel=1e-7)] * 2
+
+
+def test_authors_clip_binds_on_a_huge_push_as_the_reference():
+    """A push of 1e3 per entry makes the moves toward u_1 hundreds in L2 norm: each is clipped to 10."""
+    K = 5
+    c, r, live32 = run_both(K, 50, 1e3, seed=3)
+    torch.testing.assert_close(c.hidden, torch.from_numpy(r[1:]), rtol=1e-12, atol=1e-9)
+    torch.testing.assert_close(c.live, torch.from_numpy(live32), rtol=1e-6, atol=1e-6)
+    fresh = Consolidation([torch.zeros(400, dtype=torch.float64)], 3)  # n = 0: every recall masked
+    fresh.live.add_(1e3)
+    fresh.step()  # u_2 moves toward u_1 by 0.025 * 1e3 * sqrt(400) = 500 unclipped: clipped to 10
+    assert torch.linalg.vector_norm(fresh.hidden[0]).item() == pytest.approx(10.0, rel=1e-6)
+    assert torch.equal(fresh.live, torch.full((400,), 1e3, dtype=torch.float64))  # recall into u_1 masked
+    unclipped = Consolidation([torch.zeros(2)], K, clip=None)
+    assert unclipped.clip is None and Consolidation([torch.zeros(2)], K, clip=0).clip is None
+
+
+def test_authors_resume_mid_mask_is_bitwise_the_uninterrupted_run():
+    """state_dict at update 30 (mask_2 opens at 41), torch.save/load, a fresh chain (other init), 30 more updates:
+    the same chain and live params as the uninterrupted run, bit for bit, and the same masks on the way."""
+    K, gen = 6, torch.Generator().manual_seed(5)
+    nets = [nn.Linear(3, 4) for _ in range(2)]
+    nets[1].load_state_dict(nets[0].state_dict())
+    a = Consolidation(list(nets[0].parameters()), K, init=[torch.randn(16, generator=gen) for _ in range(K - 1)])
+    pushes = torch.randn(60, 16, generator=gen) * 1e-2
+    for t in range(30):
+        a.live.add_(pushes[t])
+        a.step()
+    buf = io.BytesIO()
+    torch.save(a.state_dict(), buf)
+    buf.seek(0)
+    b = Consolidation(list(nets[1].parameters()), K)  # hidden rows start at u_1: only the state can restore them
+    b.load_state_dict(torch.load(buf, weights_only=True))
+    assert b.update_step == 30 and torch.equal(b.rows(), a.rows()) and torch.equal(b.mask(), a.mask())
+    for t in range(30, 60):
+        for c in (a, b):
+            c.live.add_(pushes[t])
+            c.step()
+        assert torch.equal(b.mask(), a.mask())
+    assert torch.equal(b.rows(), a.rows()) and torch.equal(flat(nets[1]), flat(nets[0]))
+    assert a.mask().tolist() == [1, 1, 1, 0, 0, 0]  # 60 > T_0, T_1 = 20, 40; T_2 = 80 not yet
+
+
+def test_chain_states_do_not_cross():
+    sd = Consolidation([torch.zeros(3)], 3).state_dict()
+    assert sd["chain"] == "authors" and sd["update_step"] == 0
+    with pytest.raises(ValueError, match="chain"):
+        Paper([torch.zeros(3)], 3).load_state_dict(sd)
+    old = {k: v for k, v in Paper([torch.ones(3)], 3).state_dict().items() if k not in ("chain", "update_step")}
+    with pytest.raises(ValueError, match="before the chain option"):  # a checkpoint from before the option
+        Consolidation([torch.zeros(3)], 3).load_state_dict(old)
+    p = Paper([torch.zeros(3)], 3)
+    p.load_state_dict(old)
+    assert p.update_step == 0 and torch.equal(p.rows(), torch.ones(3, 3, dtype=torch.float64))
+    with pytest.raises(ValueError):
+        Consolidation([torch.zeros(2)], 3, chain="jacobi")
+
+
+def test_independent_init_sets_the_hidden_rows():
+    torch.manual_seed(0)
+    net, others = nn.Linear(3, 2), [nn.Linear(3, 2) for _ in range(3)]
+    c = Consolidation(list(net.parameters()), 4, init=[list(o.parameters()) for o in others])
+    for row, o in zip(c.hidden, others):
+        assert torch.equal(row, flat(o).double()) and not torch.equal(row, flat(net).double())
+    assert torch.equal(c.live, flat(net)) and (c.distances() > 0).all()
+    assert torch.equal(Consolidation(list(nn.Linear(3, 2).parameters()), 4).distances(), torch.zeros(3,
+                                                                                          dtype=torch.float64))
+    with pytest.raises(ValueError):
+        Consolidation(list(net.parameters()), 4, init=[list(o.parameters()) for o in others[:2]])
+    with pytest.raises(ValueError):
+        Consolidation(list(net.parameters()), 4, init=[torch.zeros(5)] * 3)
+
+
+def test_authors_step_is_its_matrix_without_clip():
+    """The sweep without clip is linear: its matrix, applied to the rows, is one step (every mask open)."""
+    gen = torch.Generator().manual_seed(2)
+    p = torch.randn(7, dtype=torch.float64, generator=gen)
+    c = Consolidation([p], 9, recall_mask=False, init=[torch.randn(7, dtype=torch.float64, generator=gen)
+                                                         for _ in range(8)])
+    expected = c.matrix @ c.rows()
+    c.step()
+    torch.testing.assert_close(c.rows(), expected, rtol=1e-13, atol=1e-15)
+    assert (torch.diagonal(c.matrix) < 1).all() and (torch.diagonal(c.matrix) > 0.95).all()
+
+
+@pytest.mark.slow  # compiles (seconds), in process
+def test_authors_fused_step_equals_the_plain_step_clip_binding_or_not():
+    """fused=True on the authors' chain: the compiled sweep with its clip bound, and the plain sweep when the bound
+    says a clip might bind. Over 300 updates (masks opening), a huge push at update 150 and back at 151 (clips
+    bind, the fused step falls back), a state restored at 200, with and without backflow: the plain step's numbers."""
+    for K, backflow, exact in [(9, True, True), (5, False, True), (4, True, False)]:
+        gen = torch.Generator().manual_seed(K)
+        nets = [nn.Sequential(nn.Linear(7, 5), nn.Linear(5, 3)) for _ in range(2)]
+        nets[1].load_state_dict(nets[0].state_dict())
+        N = sum(p.numel() for p in nets[0].parameters())
+        init = [0.3 * torch.randn(N, generator=gen) for _ in range(K - 1)]
+        plain, fused = (Consolidation(list(net.parameters()), K, exact=exact, backflow=backflow, fused=f, init=init)
+                        for net, f in zip(nets, (False, True)))
+        for t in range(300):
+            if t == 200:
+                fused.load_state_dict(plain.state_dict())
+            push = torch.randn(N, generator=gen) * 1e-2 + {150: 1e3, 151: -1e3}.get(t, 0.0)  # a huge push and back
+            if t == 150:
+                assert fused.fallbacks == 0
+            for c in (plain, fused):
+                c.live.add_(push)
+                c.step()
+            if exact:
+                assert torch.equal(fused.rows(), plain.rows()), t
+            else:
+                torch.testing.assert_close(fused.rows(), plain.rows(), rtol=1e-5, atol=1e-6)
+        assert 1 <= fused.fallbacks <= 3, fused.fallbacks  # only at the huge push
+        assert torch.equal(fused.mask(), plain.mask()) and fused.mask()[:3].tolist() == [1.0] * 3  # T_1 = 40
+    # a clip that only a forward move reaches (every recall masked at n = 0): u_1 = u_2 = 100, u_3 = u_4 = 0, so
+    # u_3 moves toward u_2 by 0.0125 * 100 * sqrt(100) = 12.5: its bound must come through u_2's, not be measured
+    init = [torch.full((100,), 100.0), torch.zeros(100), torch.zeros(100)]
+    chains = [Consolidation([torch.full((100,), 100.0, dtype=torch.float64)], 4, fused=f, init=init)
+              for f in (False, True)]
+    for c in chains:
+        c.step()
+    assert torch.equal(chains[1].rows(), chains[0].rows()) and chains[1].fallbacks == 1
+    assert torch.linalg.vector_norm(chains[0].hidden[1]).item() == pytest.approx(10.0, rel=1e-6)
