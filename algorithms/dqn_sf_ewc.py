@@ -130,12 +130,12 @@ class Args:
     """width of the hidden layer of the SF head [rep, w] -> hidden_dim -> |A| * feature_dim"""
 
     # Online EWC (paper Appendix "Elastic Weight Consolidation"; docs/ewc.md)
-    ewc_lambda: float = 25.0
-    """regularisation factor lambda of the penalty (lambda / 2) sum_i F_i (theta_i - theta*_i)^2"""
+    ewc_lambda: float = 10.0
+    """lambda of the penalty (lambda / 2) sum_i F_i (theta_i - theta*_i)^2 (the authors' four-rooms yaml; paper: 25)"""
     ewc_interval: int = 10_000
     """env steps between Fisher updates (F <- decay F + g^2, theta* <- theta); a multiple of --train-frequency"""
-    ewc_decay: float = 0.99
-    """decay gamma of the online Fisher, F <- gamma F + g^2 (Schwarz et al. 2018)"""
+    ewc_decay: float = 0.9
+    """decay gamma of the online Fisher, F <- gamma F + g^2 (Schwarz et al. 2018; authors' four-rooms yaml)"""
 
     # Evaluation (docs/fourrooms.md, "Metrics")
     eval_frequency: int = 100_000

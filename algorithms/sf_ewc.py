@@ -2,7 +2,8 @@
 
 Online EWC of the SF side (feature-task net and both SF heads; not the actor, not w; paper Appendix "Elastic Weight
 Consolidation"; docs/ewc.md): every L_psi update adds (lambda / 2) sum_i F_i (theta_i - theta*_i)^2 to its loss;
-every --ewc-interval env steps F <- gamma F + g^2 (g: that L_psi gradient), theta* <- theta. The rest is sf.py:
+every --ewc-interval env steps F <- gamma F + g^2 (g: the gradient of the authors' L_psi, mse(Q_1) + mse(Q_2)),
+theta* <- theta. The rest is sf.py:
 
 Q(s, a, w) = psi(s, a, w)^T w (paper Eq. 2), learned with two losses (Section 3.2, Eqs. 5-7):
   L_w   = 0.5 (r - phi_bar^T w)^2, phi_bar = h / |h| with a stop-gradient: trains only w (every 10 env steps);
@@ -325,6 +326,13 @@ def td_target(data, target_actor, sf, target_heads, w, policy_noise, noise_clip)
         return data["returns"] + data["discounts"] * min_qf_next_target
 
 
+def fisher_grad(qf1_a_values, qf2_a_values, next_q_value, ewc):
+    """The gradient the Fisher squares: that of the authors' critic loss mse(Q_1, y) + mse(Q_2, y), TD loss only
+    (no penalty), so that F, and with it lambda, is on their scale (docs/ewc.md)."""
+    fisher_loss = F.mse_loss(qf1_a_values, next_q_value) + F.mse_loss(qf2_a_values, next_q_value)
+    return torch.autograd.grad(fisher_loss, ewc.params, retain_graph=True)
+
+
 def update_sf(data, next_q_value, sf, w, q_optimizer, ewc, step):
     """L_psi (paper Eq. 6), 0.5 (y - psi_i(s, a, w)^T w)^2 for both heads: one Adam step on the feature-task net
     and the SF heads; w is a constant here (input and readout)."""
@@ -334,8 +342,8 @@ def update_sf(data, next_q_value, sf, w, q_optimizer, ewc, step):
     qf_loss = qf1_loss + qf2_loss
 
     q_optimizer.zero_grad()
+    g = fisher_grad(qf1_a_values, qf2_a_values, next_q_value, ewc) if ewc.due(step) else None  # at theta_t
     qf_loss.backward()
-    g = [p.grad.clone() for p in ewc.params] if ewc.due(step) else None  # the TD loss's own gradient at theta_t
     ewc.add_penalty_grad()  # with the F and anchor of before this update: p.grad is now that of L_TD + penalty
     if g is not None:
         ewc.update_fisher(g)  # F <- gamma F + g^2, theta* <- theta_t: g and theta* from before the step

@@ -2,7 +2,8 @@
 
 Online EWC of both critics (paper Appendix "Elastic Weight Consolidation"; docs/ewc.md): every critic update adds
 (lambda / 2) sum_i F_i (theta_i - theta*_i)^2 to its TD loss; the Fisher F and the anchor theta* are updated every
---ewc-interval env steps from that update's TD-loss gradient g, F <- gamma F + g^2, theta* <- theta. The rest is td3.py:
+--ewc-interval env steps from that update's gradient g of the authors' critic loss mse(Q_1) + mse(Q_2),
+F <- gamma F + g^2, theta* <- theta. The rest is td3.py:
 
 Twin Delayed DDPG (Fujimoto et al. 2018): twin critics, clipped double-Q target (min over the target critics),
 target policy smoothing, delayed actor and target updates; plus the n-step returns of the paper's base agent
@@ -289,6 +290,13 @@ def td_target(data, target_actor, qf1_target, qf2_target, policy_noise, noise_cl
         return data["returns"] + data["discounts"] * min_qf_next_target
 
 
+def fisher_grad(qf1_a_values, qf2_a_values, next_q_value, ewc):
+    """The gradient the Fisher squares: that of the authors' critic loss mse(Q_1, y) + mse(Q_2, y), TD loss only
+    (no penalty), so that F, and with it lambda, is on their scale (docs/ewc.md)."""
+    fisher_loss = F.mse_loss(qf1_a_values, next_q_value) + F.mse_loss(qf2_a_values, next_q_value)
+    return torch.autograd.grad(fisher_loss, ewc.params, retain_graph=True)
+
+
 def update_critics(data, next_q_value, qf1, qf2, q_optimizer, ewc, step):
     """One Adam step on the critics' TD losses 0.5 (y - Q_i(s, a))^2 (paper Eq. 6, with Q in place of psi^T w)."""
     qf1_a_values = qf1(data["obs"], data["actions"])
@@ -298,8 +306,8 @@ def update_critics(data, next_q_value, qf1, qf2, q_optimizer, ewc, step):
     qf_loss = qf1_loss + qf2_loss
 
     q_optimizer.zero_grad()
+    g = fisher_grad(qf1_a_values, qf2_a_values, next_q_value, ewc) if ewc.due(step) else None  # at theta_t
     qf_loss.backward()
-    g = [p.grad.clone() for p in ewc.params] if ewc.due(step) else None  # the TD loss's own gradient at theta_t
     ewc.add_penalty_grad()  # with the F and anchor of before this update: p.grad is now that of L_TD + penalty
     if g is not None:
         ewc.update_fisher(g)  # F <- gamma F + g^2, theta* <- theta_t: g and theta* from before the step

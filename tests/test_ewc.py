@@ -105,32 +105,47 @@ def test_state_dict_round_trip(modules):
     torch.testing.assert_close(other.anchor, torch.tensor([1.0, -1.0]))
 
 
+@pytest.mark.parametrize("name", ["td3_ewc", "sf_ewc"])
+def test_the_bodies_fisher_squares_the_gradient_of_the_authors_critic_loss(name, modules):
+    """Q_1 = a x, Q_2 = b x, x = (1, 2), y = 0, a = 1, b = 0.5: d/da mse(Q_1, y) = mean(2 a x^2) = mean(2, 8) = 5,
+    d/db mse(Q_2, y) = mean(1, 4) = 2.5, so F = (25, 6.25) (the 0.5 (.)^2 loss would give a quarter of it)."""
+    a, b = torch.nn.Parameter(torch.tensor(1.0)), torch.nn.Parameter(torch.tensor(0.5))
+    x, y = torch.tensor([1.0, 2.0]), torch.zeros(2)
+    ewc = modules[name].EWC([a, b], lam=1.0, interval=1, decay=0.5)
+    ewc.update_fisher(modules[name].fisher_grad(a * x, b * x, y, ewc))
+    torch.testing.assert_close(ewc.fisher, torch.tensor([25.0, 6.25]))
+    assert a.grad is None and b.grad is None  # the Fisher's pass leaves .grad to the TD loss's backward
+
+
 # ---------------------------------------------------------------------------------------------------------------
 # Each script's update function, against a hand sequence on cloned networks
 # ---------------------------------------------------------------------------------------------------------------
 def setup(kind, module):
     """Tiny networks of one family, seeded: (the EWC params, update(opt, data, y, *extra): the script's update
-    with extra = (ewc, step) for an EWC script, the hand TD loss, what EWC must leave alone, a batch maker)."""
+    with extra = (ewc, step) for an EWC script, the hand TD loss, what EWC must leave alone, a batch maker, the hand
+    loss whose gradient the Fisher squares: the authors' mse(Q_1) + mse(Q_2) (bodies), their 0.5 mse (four rooms))."""
     if kind == "td3":
         actor, qf1, qf2, *_ = td3_nets(module)
         return ([*qf1.parameters(), *qf2.parameters()],
                 lambda opt, data, y, *extra: module.update_critics(data, y, qf1, qf2, opt, *extra),
                 lambda data, y: sum(0.5 * F.mse_loss(q(data["obs"], data["actions"]), y) for q in (qf1, qf2)),
-                list(actor.parameters()), lambda seed: batch(seed=seed))
+                list(actor.parameters()), lambda seed: batch(seed=seed),
+                lambda data, y: sum(F.mse_loss(q(data["obs"], data["actions"]), y) for q in (qf1, qf2)))
     if kind == "sf":
         actor, net, w, *_ = sf_nets(module)
         return (list(net.parameters()), lambda opt, data, y, *extra: module.update_sf(data, y, net, w, opt, *extra),
                 lambda data, y: sum(0.5 * F.mse_loss(q, y) for q in net(data["obs"], data["actions"], w.detach())),
-                [*actor.parameters(), w], lambda seed: batch(seed=seed))
+                [*actor.parameters(), w], lambda seed: batch(seed=seed),
+                lambda data, y: sum(F.mse_loss(q, y) for q in net(data["obs"], data["actions"], w.detach())))
     if kind == "dqn":
         q = tiny_q(module)
+        td = lambda data, y: 0.5 * F.mse_loss(q(data.observations)[torch.arange(B), data.actions], y)  # noqa: E731
         return (list(q.parameters()), lambda opt, data, y, *extra: module.update_q(data, y, q, opt, *extra),
-                lambda data, y: 0.5 * F.mse_loss(q(data.observations)[torch.arange(B), data.actions], y),
-                [], lambda seed: tiny_batch(module, seed))
+                td, [], lambda seed: tiny_batch(module, seed), td)
     net, w = tiny_sf(module)
+    td = lambda data, y: 0.5 * F.mse_loss(net(data.observations, w.detach())[torch.arange(B), data.actions], y)  # noqa: E731
     return (list(net.parameters()), lambda opt, data, y, *extra: module.update_sf(data, y, net, w, opt, *extra),
-            lambda data, y: 0.5 * F.mse_loss(net(data.observations, w.detach())[torch.arange(B), data.actions], y),
-            [w], lambda seed: tiny_batch(module, seed))
+            td, [w], lambda seed: tiny_batch(module, seed), td)
 
 
 BASE = {"td3_ewc": "td3", "sf_ewc": "sf", "dqn_ewc": "dqn", "dqn_sf_ewc": "dqn_sf"}
@@ -144,10 +159,11 @@ def targets(data, seed):
 LAM, INTERVAL, DECAY, LR, STEPS = 1e3, 2, 0.5, 1e-2, range(1, 5)  # Fisher updates at steps 2 and 4
 
 
-def hand_sequence(params, td_loss, make_batch, lam=LAM):
+def hand_sequence(params, td_loss, make_batch, fisher_loss, lam=LAM):
     """Online EWC written out per parameter: L = L_TD + sum (lam / 2) F (theta - theta*)^2, one Adam step on it;
-    at steps that are multiples of the interval, F <- decay F + g^2 with g = grad L_TD at theta_t and theta* <- theta_t
-    (this step's own penalty uses the F of before). Returns (F, theta*, theta) after every step."""
+    at steps that are multiples of the interval, F <- decay F + g^2 with g = grad fisher_loss (the authors' TD loss)
+    at theta_t and theta* <- theta_t (this step's own penalty uses the F of before). Returns (F, theta*, theta) after
+    every step."""
     fisher, anchor = [torch.zeros_like(p) for p in params], [p.detach().clone() for p in params]
     opt, history = torch.optim.Adam(params, lr=LR), []
     for step in STEPS:
@@ -155,7 +171,7 @@ def hand_sequence(params, td_loss, make_batch, lam=LAM):
         td = td_loss(data, targets(data, step))
         penalty = sum((lam / 2 * f * (p - a) ** 2).sum() for p, f, a in zip(params, fisher, anchor))
         if step % INTERVAL == 0:
-            g = torch.autograd.grad(td, params, retain_graph=True)
+            g = torch.autograd.grad(fisher_loss(data, targets(data, step)), params)
             fisher = [DECAY * f + gi**2 for f, gi in zip(fisher, g)]
             anchor = [p.detach().clone() for p in params]
         opt.zero_grad()
@@ -170,12 +186,12 @@ def test_the_update_is_one_adam_step_on_td_plus_penalty_with_the_fisher_of_its_o
     """The script's update on one set of networks, the hand sequence on another built the same way: the same
     parameters, F and anchor after every step; F changes at steps 2 and 4 only; EWC changed the result."""
     module = modules[name]
-    ewc_params, update, _, untouched, make_batch = setup(BASE[name], module)
-    hand_params, _, hand_td, _, _ = setup(BASE[name], module)
-    plain_params, _, plain_td, _, _ = setup(BASE[name], module)
+    ewc_params, update, _, untouched, make_batch, _ = setup(BASE[name], module)
+    hand_params, _, hand_td, _, _, hand_fisher = setup(BASE[name], module)
+    plain_params, _, plain_td, _, _, plain_fisher = setup(BASE[name], module)
     before = [t.detach().clone() for t in untouched]
     ewc, opt = module.EWC(ewc_params, LAM, INTERVAL, DECAY), torch.optim.Adam(ewc_params, lr=LR)
-    history, previous = hand_sequence(hand_params, hand_td, make_batch), torch.zeros_like(ewc.fisher)
+    history, previous = hand_sequence(hand_params, hand_td, make_batch, hand_fisher), torch.zeros_like(ewc.fisher)
     changed = []
     for step, (fisher, anchor, theta) in zip(STEPS, history):
         data = make_batch(step)
@@ -186,7 +202,7 @@ def test_the_update_is_one_adam_step_on_td_plus_penalty_with_the_fisher_of_its_o
         changed += [step] if not torch.equal(ewc.fisher, previous) else []
         previous = ewc.fisher.clone()
     assert changed == [2, 4]
-    hand_sequence(plain_params, plain_td, make_batch, lam=0.0)  # the same without the penalty
+    hand_sequence(plain_params, plain_td, make_batch, plain_fisher, lam=0.0)  # the same without the penalty
     assert (flat(ewc_params) - flat(plain_params)).abs().max() > 1e-4, "the penalty had no effect: the test is blind"
     for t, t0 in zip(untouched, before):  # the actor, w: no EWC step, no gradient
         assert torch.equal(t.detach(), t0) and t.grad is None
@@ -195,7 +211,7 @@ def test_the_update_is_one_adam_step_on_td_plus_penalty_with_the_fisher_of_its_o
 @pytest.mark.parametrize("name", SCRIPTS)
 def test_before_the_first_fisher_update_the_update_is_the_base_update_bit_for_bit(name, modules):
     """F = 0 until the first Fisher update: the EWC script's update equals its base script's exactly."""
-    ewc_params, update, _, _, make_batch = setup(BASE[name], modules[name])
+    ewc_params, update, _, _, make_batch, _ = setup(BASE[name], modules[name])
     base_params, base_update, *_ = setup(BASE[name], load_script(BASE[name]))
     ewc, opt = modules[name].EWC(ewc_params, LAM, 1000, DECAY), torch.optim.Adam(ewc_params, lr=LR)
     base_opt = torch.optim.Adam(base_params, lr=LR)
@@ -278,7 +294,8 @@ def test_smoke_run(name, smoke):
     s = summary(run)
     assert (BODIES_KEYS if bodies else FOURROOMS_KEYS) <= set(s)
     assert s["status"] == "ok" and s["error"] is None and s["args"]["drift"] == DRIFT_OF[name]
-    assert s["args"]["ewc_lambda"] == 25.0 and s["args"]["ewc_decay"] == 0.99  # the paper's defaults
+    defaults = (25.0, 0.99) if bodies else (10.0, 0.9)  # the paper's lambda (bodies); the authors' four-rooms yaml
+    assert (s["args"]["ewc_lambda"], s["args"]["ewc_decay"]) == defaults
     numbers = [s[k] for k in ("final_eval_return", "auc", "sps", "wall_time_s")] + s["eval_returns"]
     assert all(isinstance(x, float) and math.isfinite(x) for x in numbers + list(s["losses"].values())), numbers
     expected = (BASE_TAGS | (SF_TAGS if name == "sf_ewc" else set()) if bodies else expected_tags(name)) | EWC_TAGS
