@@ -276,10 +276,20 @@ class SFNetwork(nn.Module):
         return tuple(p @ w for p in self.recall(self, psi, w, (x, a, w), {"heads": self.heads[: len(psi)]}))
 
 
+def recall_mask(update_step, num_variables):
+    """The authors' recall mask (docs/xattn.md): mask[0] = 1 (u_1); mask[k] = 1 once `update_step`, the updates done
+    before this one, exceeds T_{k-1} = 20 * 2^(k-1), their timescale ceil(C_{k-1} / (g lr)), C_i = 2^i, g = 0.1 / C_1,
+    lr 1: u_2 is recalled after 20 updates, u_9 after 2,560."""
+    return torch.tensor([1.0] + [float(20 * 2**i < update_step) for i in range(num_variables - 1)])
+
+
 class Recall(nn.Module):
-    """Cross-attention recall (paper Appendix N, Fig. 6a): psi_k = `net` (sfs=True) with the parameters u_k, k = 1..K,
-    one vmapped functional_call over the chain's rows, as constants; d_k = LN(psi_k - psi_{k-1}), k = 2..K, no affine;
-    alpha = softmax_k((W_q w) . (W_k d_k) / sqrt(D)); psi_recalled = psi + gamma_v (g_12/C_1) sum_k alpha_k W_v d_k."""
+    """Cross-attention recall (paper Appendix N, Fig. 6a; the authors' SFSoftmaxAttentionDiffUniqueNetwork):
+    psi_1 = psi, the live SFs (with gradient), and psi_k = `net` (sfs=True) with the parameters u_k, k = 2..K, one
+    vmapped functional_call over the chain's rows, as constants; d = LN(psi_k - psi_{k-1}, k = 2..K) over the
+    (K-1) x D differences of each sample and head (action) jointly, no affine;
+    alpha = softmax_k((W_q w) . (W_k d_k) / sqrt(D)), zeroed where the mask is 0;
+    psi_recalled = psi + gamma_v (g_12/C_1) sum_k alpha_k W_v d_k."""
 
     def __init__(self, net, consolidation, feature_dim, attention_dim, gain, scale):
         super().__init__()
@@ -287,22 +297,37 @@ class Recall(nn.Module):
                                             for n in (attention_dim, attention_dim, feature_dim))  # W_q, W_k, W_v
         self.gain, self.scale = nn.Parameter(torch.tensor(float(gain))), scale  # gamma_v (learned), g_12 / C_1
         self.consolidation, self.version, self.alpha, params = consolidation, None, None, consolidation.params
-        self.flat = consolidation.live.repeat(consolidation.num_variables, 1)  # u_1..u_K in the params' dtype
+        self.flat = consolidation.live.repeat(consolidation.num_variables - 1, 1)  # u_2..u_K in the params' dtype
         self.rows = {name: col.view(len(col), *p.shape) for (name, _), col, p in zip(  # views into flat, by name
             net.named_parameters(), self.flat.split([p.numel() for p in params], 1), params)}
+        self.mask = torch.ones(consolidation.num_variables, device=self.flat.device)  # (K,): set_mask, recall_mask
+        self.mask_host = self.mask.cpu().clone()
+
+    def set_mask(self, mask):
+        """The recall mask from now on, copied in place (to the device) only when it changed: K - 1 times a run."""
+        if not torch.equal(mask, self.mask_host):
+            self.mask_host = mask.clone()
+            self.mask.copy_(mask)
 
     @torch.compiler.disable  # as is under --compile too: a compiled graph would not see the version counter move
     def sync(self):
-        self.flat[0].copy_(self.consolidation.live)  # u_1; u_2..u_K once after each change (always in place)
-        if self.version != self.consolidation.hidden._version:
-            self.flat[1:].copy_(self.consolidation.hidden)
+        if self.version != self.consolidation.hidden._version:  # u_2..u_K once after each change (always in place)
+            self.flat.copy_(self.consolidation.hidden)
             self.version = self.consolidation.hidden._version
+
+    @staticmethod
+    def differences(chain):
+        """LN(psi_k - psi_{k-1}), k = 2..K, of chain (K, ..., D), over each (K-1) x D block jointly (the authors'
+        LayerNorm without scale or bias, eps 1e-6): a fast variable's larger difference stays the larger one."""
+        d = (chain[1:] - chain[:-1]).movedim(0, -2)  # (..., K-1, D)
+        return F.layer_norm(d, d.shape[-2:], eps=1e-6).movedim(-2, 0)  # (K-1, ..., D)
 
     def forward(self, net, psi, w, args, kwargs):
         self.sync()
-        chain = torch.func.vmap(lambda p: torch.func.functional_call(net, p, args, {**kwargs, "sfs": True}))(self.rows)
-        d = F.layer_norm(chain[1:] - chain[:-1], chain.shape[-1:])  # (K-1, ..., d)
+        slow = torch.func.vmap(lambda p: torch.func.functional_call(net, p, args, {**kwargs, "sfs": True}))(self.rows)
+        d = self.differences(torch.cat([psi[None], slow]))  # psi_1 live: d_2 carries gradient into u_1 too
         alpha = torch.softmax(self.key(d) @ self.query(w) / self.query.out_features**0.5, dim=0)  # over k = 2..K
+        alpha = alpha * self.mask[1:].view(-1, *[1] * (alpha.dim() - 1))  # after the softmax, as the authors
         self.alpha = alpha.detach()  # logged as attention/u{k}
         return psi + self.gain * self.scale * (alpha[..., None] * self.value(d)).sum(0)
 
@@ -622,6 +647,7 @@ if __name__ == "__main__":
 
             # ALGO LOGIC: training.
             if global_step > args.learning_starts and global_step % args.train_frequency == 0:
+                sf.recall.set_mask(recall_mask(n_updates, args.num_consolidation_variables))  # updates done before
                 data = {k: torch.as_tensor(v, device=device) for k, v in rb.sample(args.batch_size).items()}
                 n_updates += 1
                 next_q_value = td_target(data, target_actor, sf, target_heads, w.detach(), args.policy_noise,

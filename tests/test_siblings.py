@@ -27,9 +27,9 @@ EDITABLE = {  # (base, sibling): the base lines (by a piece of their text) that 
     ("dqn.py", "dqn_cbp.py"): (64,),
     # the forward pass reads psi through Recall (~25 lines); the chain is built without backflow
     ("sf_sc.py", "sf_sc_xattn.py"): ("def forward(self, x, a, w", "return tuple(head(h) @ w", "args.consolidation_lr,",
-                                     64),  # + Recall.sync, as is under --compile
+                                     92),  # + Recall.sync, as is under --compile; the mask (recall_mask, set_mask)
     ("dqn_sf_sc.py", "dqn_sf_sc_xattn.py"): ("def forward(self, x, w", "return self.sf(x, w) @ w",
-                                             "args.c1, args.consolidation_lr, fused", 64),
+                                             "args.c1, args.consolidation_lr, fused", 92),
 }
 
 

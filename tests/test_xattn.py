@@ -68,14 +68,17 @@ def row_net(module, net, cons, k):
     return other
 
 
-def hand_recall(module, net, cons, w, args, psi):
-    """psi_recalled by hand: psi_k from a network per row, LN without affine, softmax over k = 2..K."""
-    chain = torch.stack([row_net(module, net, cons, k)(*args, w, sfs=True) for k in range(K)])
+def hand_recall(module, net, cons, w, args, psi, mask=(1.0,) * K):
+    """psi_recalled by hand: psi_1 = psi (the live SFs, with their gradient), psi_k from a network per row; the K - 1
+    differences of each sample and head (action) normalised together, no affine, eps 1e-6; softmax over k = 2..K,
+    then alpha_k = 0 where mask[k - 1] = 0."""
+    chain = torch.stack([psi] + [row_net(module, net, cons, k)(*args, w, sfs=True) for k in range(1, K)])
     d = chain[1:] - chain[:-1]
-    d = (d - d.mean(-1, keepdim=True)) / torch.sqrt(d.var(-1, unbiased=False, keepdim=True) + 1e-5)
+    mean, var = d.mean(dim=(0, -1), keepdim=True), d.var(dim=(0, -1), correction=0, keepdim=True)
+    d = (d - mean) / torch.sqrt(var + 1e-6)
     r = net.recall
     scores = torch.einsum("k...e,e->k...", d @ r.key.weight.T, r.query.weight @ w) / math.sqrt(D)
-    alpha = torch.softmax(scores, dim=0)
+    alpha = torch.softmax(scores, dim=0) * torch.tensor(mask[1:]).view(-1, 1, 1)
     return psi + r.gain * (0.125 / 2.0) * (alpha[..., None] * (d @ r.value.weight.T)).sum(0), alpha
 
 
@@ -95,6 +98,47 @@ def test_recall_equals_the_hand_computation_with_a_network_per_row(name):
         torch.testing.assert_close(q, expected @ w)
     torch.testing.assert_close(net.recall.alpha, alpha)
     assert (expected - psi).abs().max() > 1e-3  # the recall term is not negligible here: the check means something
+
+
+@pytest.mark.parametrize("name", [CONTINUOUS, FOURROOMS])
+def test_the_differences_are_normalised_jointly_per_sample(name):
+    """K = 3, D = 2, psi_1..3 = (0, 0), (1, 1), (1, 5): the differences (1, 1), (0, 4) have mean 1.5 and variance
+    2.25 together, so LN gives (-1/3, -1/3), (-1, 5/3) (alone, (1, 1) would be (0, 0)); a second sample 10x the
+    first gets the same (normalised on its own, not with the batch)."""
+    one = torch.tensor([[0.0, 0.0], [1.0, 1.0], [1.0, 5.0]])
+    chain = torch.stack([one, 10 * one], 1)  # (K, samples, D)
+    expected = torch.tensor([[-1 / 3, -1 / 3], [-1.0, 5 / 3]])
+    torch.testing.assert_close(load_script(name).Recall.differences(chain), torch.stack([expected, expected], 1))
+
+
+def test_recall_mask_by_hand(xc, xf):
+    """mask[k] = 1 once more than T_{k-1} = 20 * 2^(k-1) updates are done: u_2 after 20, u_3 after 40, u_9 after 2560."""
+    for module in (xc, xf):
+        assert module.recall_mask(0, 9).tolist() == [1.0] + [0.0] * 8
+        assert module.recall_mask(20, 9).tolist() == [1.0] + [0.0] * 8
+        assert module.recall_mask(21, 9).tolist() == [1.0, 1.0] + [0.0] * 7
+        assert module.recall_mask(41, 9).tolist() == [1.0, 1.0, 1.0] + [0.0] * 6
+        assert module.recall_mask(2560, 9).tolist() == [1.0] * 8 + [0.0]
+        assert module.recall_mask(2561, 9).tolist() == [1.0] * 9
+
+
+@pytest.mark.parametrize("name", [CONTINUOUS, FOURROOMS])
+def test_masked_variables_get_zero_probability_and_the_others_keep_theirs(name):
+    """u_3 masked: alpha_3 = 0 exactly, alpha_2 and alpha_4 those of the unmasked softmax (the authors zero after
+    the softmax), and psi_recalled the hand computation's with that mask."""
+    module = load_script(name)
+    net, w, cons = build(module)
+    _, args = inputs(module)
+    with torch.no_grad():
+        net(*args, w)
+        unmasked = net.recall.alpha.clone()
+        net.recall.set_mask(torch.tensor([1.0, 1.0, 0.0, 1.0]))
+        q = net(*args, w)
+        expected, alpha = hand_recall(module, net, cons, w, args, net(*args, w, sfs=True), mask=(1.0, 1.0, 0.0, 1.0))
+    assert (net.recall.alpha[1] == 0).all() and (net.recall.alpha[[0, 2]] > 0).all()
+    torch.testing.assert_close(net.recall.alpha[[0, 2]], unmasked[[0, 2]])
+    torch.testing.assert_close(net.recall.alpha, alpha)
+    torch.testing.assert_close(torch.stack(q) if name == CONTINUOUS else q, expected @ w)
 
 
 @pytest.mark.parametrize("name", [CONTINUOUS, FOURROOMS])
@@ -132,10 +176,10 @@ def test_gain_zero_gives_the_sc_scripts_q_values(name, base):
         assert torch.equal(net(data.observations, w.detach()), plain(data.observations, w.detach()))
 
 
-def test_td_loss_trains_the_attention_and_u1_only_through_the_additive_path(xc):
+def test_td_loss_trains_the_attention_and_u1_also_through_d2(xc):
     """One update_sf of the continuous script against a twin stepped by hand: W_q, W_k, W_v and the gain get
-    gradients and Adam steps; u_1's gradient is the one with the recall term held constant (no gradient through
-    the slow SFs or the keys); the chain's rows carry no gradient; no backflow: u_1 is the Adam step alone."""
+    gradients and Adam steps; u_1's gradient is the hand recall's, with psi_1 live inside d_2 (so not the one with
+    the recall term held constant); the chain's rows carry no gradient; no backflow: u_1 is the Adam step alone."""
     net, w, cons = build(xc)
     twin, twin_w, twin_cons = build(xc)
     opt = torch.optim.Adam(list(net.parameters())[: len(cons.params)], lr=1e-2)
@@ -151,9 +195,13 @@ def test_td_loss_trains_the_attention_and_u1_only_through_the_additive_path(xc):
     held = [p @ twin_w.detach() + (qi - p @ twin_w.detach()).detach() for p, qi in zip(psi, q)]  # recall constant
     loss = sum(0.5 * F.mse_loss(qi, y) for qi in q)
     grads = torch.autograd.grad(loss, sf_params + attention, retain_graph=True)
-    held_grads = torch.autograd.grad(sum(0.5 * F.mse_loss(qi, y) for qi in held), sf_params)
-    for g, h in zip(grads, held_grads):
-        torch.testing.assert_close(g, h, rtol=1e-5, atol=1e-7)
+    held_grads = torch.autograd.grad(sum(0.5 * F.mse_loss(qi, y) for qi in held), sf_params, retain_graph=True)
+    by_hand, _ = hand_recall(xc, twin, twin_cons, twin_w.detach(), (data["obs"], data["actions"]), psi)
+    hand_grads = torch.autograd.grad(sum(0.5 * F.mse_loss(p @ twin_w.detach(), y) for p in by_hand),
+                                     sf_params + attention, retain_graph=True)
+    for g, h in zip(grads, hand_grads):
+        torch.testing.assert_close(g, h, rtol=1e-4, atol=1e-6)
+    assert max((g - h).abs().max() for g, h in zip(grads, held_grads)) > 1e-4, "no gradient into u_1 through d_2"
     assert all(g.abs().sum() > 0 for g in grads[len(sf_params):]), "W_q, W_k, W_v and the gain all learn"
     assert not twin.recall.flat.requires_grad and all(not r.requires_grad for r in twin.recall.rows.values())
 
@@ -193,8 +241,8 @@ def test_cached_rows_follow_the_chain(name):
         del other.recall
         other.recall = copy.deepcopy(net.recall)  # the same weights, its consolidation a copy: ...
         other.recall.consolidation, other.recall.version = cons, None  # ... pointed back at this chain
-        other.recall.flat = cons.live.repeat(K, 1)
-        other.recall.rows = {n: c.view(K, *p.shape) for (n, _), c, p in zip(
+        other.recall.flat = cons.live.repeat(K - 1, 1)
+        other.recall.rows = {n: c.view(K - 1, *p.shape) for (n, _), c, p in zip(
             list(net.named_parameters())[: len(cons.params)], other.recall.flat.split(
                 [p.numel() for p in cons.params], 1), cons.params)}
         return other(*args, w.detach())
@@ -260,8 +308,8 @@ def test_smoke_run(name, tmp_path_factory):
     assert len(tags["attention/u9"]) == 1 and result["losses"]["attention/u9"] == tags["attention/u9"][-1][1]
     for tag, values in tags.items():
         assert values and all(math.isfinite(v) for _, v in values), tag
-    last = [tags[f"attention/u{k}"][-1][1] for k in range(2, 10)]
-    assert sum(last) == pytest.approx(1.0, abs=1e-5) and min(last) > 0
+    last = [tags[f"attention/u{k}"][-1][1] for k in range(2, 10)]  # update 100: 99 done, u_2..u_4 past their T
+    assert min(last[:3]) > 0 and max(last[3:]) == 0 and sum(last) <= 1 + 1e-5
     assert result["args"]["drift"] == ("periodic" if name == CONTINUOUS else "ou")
 
 
