@@ -2,7 +2,7 @@
 
 Proximal Policy Optimization (Schulman et al. 2017) in the shape of CleanRL's continuous-action PPO: parallel
 envs, generalised advantage estimation, the clipped surrogate, a (clipped) value loss, an entropy bonus, a
-gradient-norm clip, learning-rate annealing and running observation normalisation. Every env follows the run's
+gradient-norm clip, optional learning-rate annealing and running observation normalisation. Every env follows the run's
 one drift clock, which counts the samples of all envs, and a truncation bootstraps from the value of the
 episode's final observation. Details and deviations from CleanRL and the authors' code: docs/ppo.md.
 
@@ -93,8 +93,8 @@ class Args:
     """number of parallel envs (the authors' code: 4)"""
     num_steps: int = 2048
     """steps each env runs per rollout (an iteration collects num_envs * num_steps samples)"""
-    anneal_lr: bool = True
-    """anneal the learning rate linearly to 0 over the iterations"""
+    anneal_lr: bool = False
+    """anneal the learning rate linearly to 0 over the iterations (CleanRL's default; off: the drift never ends)"""
     gamma: float = 0.99
     """discount factor"""
     gae_lambda: float = 0.95
@@ -283,6 +283,15 @@ def update_agent(mb, agent, optimizer, args):
     nn.utils.clip_grad_norm_(agent.parameters(), args.max_grad_norm)
     optimizer.step()
     return stats
+
+
+def set_learning_rate(optimizer, args, iteration, num_iterations):
+    """The rate of `iteration` (1-based): --learning-rate throughout, or with --anneal-lr CleanRL's linear anneal to 0
+    (off by default: a policy must keep following a drift that never ends; docs/ppo.md). In place for --compile."""
+    if args.anneal_lr:
+        lr = (1.0 - (iteration - 1.0) / num_iterations) * args.learning_rate
+        group = optimizer.param_groups[0]
+        group["lr"] = group["lr"].fill_(lr) if torch.is_tensor(group["lr"]) else lr
 
 
 class Compiled:
@@ -529,11 +538,7 @@ if __name__ == "__main__":
         next_checkpoint = (global_step // every + 1) * every
         progress = Progress(final_step, global_step)
         for iteration in range(start_iteration + 1, num_iterations + 1):
-            # Annealing the rate if instructed to do so.
-            if args.anneal_lr:
-                lr = (1.0 - (iteration - 1.0) / num_iterations) * args.learning_rate
-                group = optimizer.param_groups[0]
-                group["lr"] = group["lr"].fill_(lr) if torch.is_tensor(group["lr"]) else lr
+            set_learning_rate(optimizer, args, iteration, num_iterations)  # annealed only with --anneal-lr
 
             for step in range(args.num_steps):
                 global_step += args.num_envs

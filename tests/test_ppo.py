@@ -165,6 +165,21 @@ def test_every_env_sees_the_mass_a_single_env_run_sees_at_that_sample(ppo):
         assert ppo.block_scale(four, 4000 * k, 10_000) == path[4 * k]
 
 
+@pytest.mark.parametrize("as_tensor", [False, True])  # --compile keeps the rate a tensor, filled in place
+def test_the_learning_rate_is_constant_by_default_and_anneals_with_the_flag(ppo, as_tensor):
+    """9 iterations at 3e-4: by default 3e-4 at each; with --anneal-lr 3e-4 (1 - (i - 1) / 9): 3e-4 at the first,
+    3e-4 / 9 at the last (CleanRL's schedule)."""
+    for anneal, expected in ((False, [3e-4] * 9), (True, [3e-4 * (9 - i) / 9 for i in range(9)])):
+        args = ppo.Args(**({"anneal_lr": True} if anneal else {}))
+        lr0 = torch.tensor(args.learning_rate) if as_tensor else args.learning_rate
+        optimizer = torch.optim.Adam([torch.nn.Parameter(torch.zeros(1))], lr=lr0, eps=1e-5)
+        seen = []
+        for iteration in range(1, 10):
+            ppo.set_learning_rate(optimizer, args, iteration, 9)
+            seen.append(float(optimizer.param_groups[0]["lr"]))
+        assert seen == pytest.approx(expected, rel=1e-6), anneal
+
+
 # ---------------------------------------------------------------------------------------------------------------
 # The script, run as a user runs it
 # ---------------------------------------------------------------------------------------------------------------
@@ -212,7 +227,7 @@ def test_smoke_run(drift, tmp_path_factory):
     assert values(tags, "eval/episodic_return") == pytest.approx(s["eval_returns"])
     assert values(tags, "eval/auc")[-1] == pytest.approx(s["auc"])
     assert [step for step, _ in tags["charts/episodic_length"]] == [2000, 2000, 4000, 4000]  # both envs, together
-    assert values(tags, "charts/learning_rate")[-1] == pytest.approx(3e-4 / 9)  # annealed: the last of 9
+    assert values(tags, "charts/learning_rate") == pytest.approx([3e-4] * 9)  # constant: --anneal-lr is off
 
     # the drift clock: episodes start at samples 0, 2000, 4000 (both envs); a block is 1000 samples
     drift_process = envs.make_env("cheetah", drift, "severe", 3, period=3000).unwrapped.drift
@@ -259,9 +274,9 @@ def test_ctrl_c_mid_episode_checkpoints_and_resumes_to_the_same_numbers(tmp_path
 
 @pytest.mark.slow
 def test_compile_gives_the_plain_numbers(tmp_path_factory):
-    """--compile: the update and the rollout's action step under torch.compile. Two iterations (the lr annealed
-    once): float rounding differences grow through the on-policy rollouts, iteration after iteration."""
-    short = ["--total-timesteps", "1024"]  # later flags win in tyro
+    """--compile: the update and the rollout's action step under torch.compile. Two iterations (with --anneal-lr,
+    the lr annealed once, in place): float rounding differences grow through the on-policy rollouts."""
+    short = ["--total-timesteps", "1024", "--anneal-lr"]  # later flags win in tyro
     plain = tiny_run("periodic", tmp_path_factory, short)[2]
     s = tiny_run("periodic", tmp_path_factory, [*short, "--compile"])[2]
     assert s["status"] == "ok" and s["compile_time_s"] > 0 and plain["compile_time_s"] == 0
