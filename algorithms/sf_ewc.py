@@ -330,7 +330,7 @@ def fisher_grad(qf1_a_values, qf2_a_values, next_q_value, ewc):
     """The gradient the Fisher squares: that of the authors' critic loss mse(Q_1, y) + mse(Q_2, y), TD loss only
     (no penalty), so that F, and with it lambda, is on their scale (docs/ewc.md)."""
     fisher_loss = F.mse_loss(qf1_a_values, next_q_value) + F.mse_loss(qf2_a_values, next_q_value)
-    return torch.autograd.grad(fisher_loss, ewc.params, retain_graph=True)
+    return torch.autograd.grad(fisher_loss, ewc.params)
 
 
 def update_sf(data, next_q_value, sf, w, q_optimizer, ewc, step):
@@ -342,8 +342,10 @@ def update_sf(data, next_q_value, sf, w, q_optimizer, ewc, step):
     qf_loss = qf1_loss + qf2_loss
 
     q_optimizer.zero_grad()
-    g = fisher_grad(qf1_a_values, qf2_a_values, next_q_value, ewc) if ewc.due(step) else None  # at theta_t
     qf_loss.backward()
+    g = None
+    if ewc.due(step):  # a forward of its own at theta_t: under --compile a graph's backward runs only once
+        g = fisher_grad(*sf(data["obs"], data["actions"], w.detach()), next_q_value, ewc)
     ewc.add_penalty_grad()  # with the F and anchor of before this update: p.grad is now that of L_TD + penalty
     if g is not None:
         ewc.update_fisher(g)  # F <- gamma F + g^2, theta* <- theta_t: g and theta* from before the step

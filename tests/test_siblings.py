@@ -17,8 +17,8 @@ EDITABLE = {  # (base, sibling): the base lines (by a piece of their text) that 
     ("sf.py", "sf_sc.py"): ("def update_sf(", "= update_sf("),
     ("dqn.py", "dqn_sc.py"): ("def update_q(", "= update_q("),
     ("dqn_sf.py", "dqn_sf_sc.py"): ("def update_sf(", "= update_sf("),
-    ("td3.py", "td3_ewc.py"): ("def update_critics(", "= update_critics(", 80),  # the EWC class: 37, fisher_grad: 7
-    ("sf.py", "sf_ewc.py"): ("def update_sf(", "= update_sf(", 80),
+    ("td3.py", "td3_ewc.py"): ("def update_critics(", "= update_critics(", 84),  # the EWC class: 37, fisher_grad: 10
+    ("sf.py", "sf_ewc.py"): ("def update_sf(", "= update_sf(", 84),
     ("dqn.py", "dqn_ewc.py"): ("def update_q(", "= update_q(", 71),
     ("dqn_sf.py", "dqn_sf_ewc.py"): ("def update_sf(", "= update_sf(", 71),
     ("td3.py", "td3_plast.py"): (60,),  # no base line edited; InjectedHead and inject(): ~25 lines
