@@ -17,8 +17,8 @@ EDITABLE = {  # (base, sibling): the base lines (by a piece of their text) that 
     ("sf.py", "sf_sc.py"): ("def update_sf(", "= update_sf("),
     ("dqn.py", "dqn_sc.py"): ("def update_q(", "= update_q("),
     ("dqn_sf.py", "dqn_sf_sc.py"): ("def update_sf(", "= update_sf("),
-    ("td3.py", "td3_ewc.py"): ("def update_critics(", "= update_critics(", 71),  # the EWC class: 37 lines
-    ("sf.py", "sf_ewc.py"): ("def update_sf(", "= update_sf(", 71),
+    ("td3.py", "td3_ewc.py"): ("def update_critics(", "= update_critics(", 84),  # the EWC class: 37, fisher_grad: 10
+    ("sf.py", "sf_ewc.py"): ("def update_sf(", "= update_sf(", 84),
     ("dqn.py", "dqn_ewc.py"): ("def update_q(", "= update_q(", 71),
     ("dqn_sf.py", "dqn_sf_ewc.py"): ("def update_sf(", "= update_sf(", 71),
     ("td3.py", "td3_plast.py"): (60,),  # no base line edited; InjectedHead and inject(): ~25 lines
@@ -27,9 +27,9 @@ EDITABLE = {  # (base, sibling): the base lines (by a piece of their text) that 
     ("dqn.py", "dqn_cbp.py"): (64,),
     # the forward pass reads psi through Recall (~25 lines); the chain is built without backflow
     ("sf_sc.py", "sf_sc_xattn.py"): ("def forward(self, x, a, w", "return tuple(head(h) @ w", "args.consolidation_lr,",
-                                     64),  # + Recall.sync, as is under --compile
+                                     92),  # + Recall.sync, as is under --compile; the mask (recall_mask, set_mask)
     ("dqn_sf_sc.py", "dqn_sf_sc_xattn.py"): ("def forward(self, x, w", "return self.sf(x, w) @ w",
-                                             "args.c1, args.consolidation_lr, fused", 64),
+                                             "args.c1, args.consolidation_lr, fused", 92),
 }
 
 
