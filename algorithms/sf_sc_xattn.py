@@ -288,11 +288,10 @@ class SFNetwork(nn.Module):
         return tuple(p @ w for p in self.recall(self, psi, w, (x, a, w), {"heads": self.heads[: len(psi)]}))
 
 
-def recall_mask(update_step, num_variables):
-    """The authors' recall mask (docs/xattn.md): mask[0] = 1 (u_1); mask[k] = 1 once `update_step`, the updates done
-    before this one, exceeds T_{k-1} = 20 * 2^(k-1), their timescale ceil(C_{k-1} / (g lr)), C_i = 2^i, g = 0.1 / C_1,
-    lr 1: u_2 is recalled after 20 updates, u_9 after 2,560."""
-    return torch.tensor([1.0] + [float(20 * 2**i < update_step) for i in range(num_variables - 1)])
+def recall_scale(args):
+    """The weight of u_2's pull on u_1 in the chain in use, which the recall replaces (docs/xattn.md): the authors'
+    g / c_1 = 1 / (s c_1) = 0.025; Appendix B's eta_1 g_12 = g_12 / C_1 = 0.0625 (the paper's text)."""
+    return args.g12 / args.c1 if args.chain == "paper" else 1.0 / (args.capacity_scaling * args.c1)
 
 
 class Recall(nn.Module):
@@ -301,25 +300,22 @@ class Recall(nn.Module):
     vmapped functional_call over the chain's rows, as constants; d = LN(psi_k - psi_{k-1}, k = 2..K) over the
     (K-1) x D differences of each sample and head (action) jointly, no affine;
     alpha = softmax_k((W_q w) . (W_k d_k) / sqrt(D)), zeroed where the mask is 0;
-    psi_recalled = psi + gamma_v (g_12/C_1) sum_k alpha_k W_v d_k."""
+    psi_recalled = psi + gamma_v scale sum_k alpha_k W_v d_k (scale: recall_scale)."""
 
     def __init__(self, net, consolidation, feature_dim, attention_dim, gain, scale):
         super().__init__()
         self.query, self.key, self.value = (nn.Linear(feature_dim, n, bias=False)
                                             for n in (attention_dim, attention_dim, feature_dim))  # W_q, W_k, W_v
-        self.gain, self.scale = nn.Parameter(torch.tensor(float(gain))), scale  # gamma_v (learned), g_12 / C_1
+        self.gain, self.scale = nn.Parameter(torch.tensor(float(gain))), scale  # gamma_v (learned), recall_scale
         self.consolidation, self.version, self.alpha, params = consolidation, None, None, consolidation.params
         self.flat = consolidation.live.repeat(consolidation.num_variables - 1, 1)  # u_2..u_K in the params' dtype
         self.rows = {name: col.view(len(col), *p.shape) for (name, _), col, p in zip(  # views into flat, by name
             net.named_parameters(), self.flat.split([p.numel() for p in params], 1), params)}
-        self.mask = torch.ones(consolidation.num_variables, device=self.flat.device)  # (K,): set_mask, recall_mask
-        self.mask_host = self.mask.cpu().clone()
+        self.mask = torch.ones(consolidation.num_variables, device=self.flat.device)  # (K,): set_mask
 
     def set_mask(self, mask):
-        """The recall mask from now on, copied in place (to the device) only when it changed: K - 1 times a run."""
-        if not torch.equal(mask, self.mask_host):
-            self.mask_host = mask.clone()
-            self.mask.copy_(mask)
+        """The recall mask from now on (Consolidation.mask(): the chain's timescales), copied in place."""
+        self.mask.copy_(mask)
 
     @torch.compiler.disable  # as is under --compile too: a compiled graph would not see the version counter move
     def sync(self):
@@ -582,7 +578,7 @@ if __name__ == "__main__":
                                       chain=args.chain, scaling=args.capacity_scaling, recall_mask=args.recall_mask,
                                       clip=args.consolidation_clip, init=init)
         sf.recall = Recall(sf, consolidation, args.feature_dim, args.attention_dim, args.attention_gain,
-                           args.g12 / args.c1).to(device)  # psi_recalled everywhere below: TD loss, target, actor
+                           recall_scale(args)).to(device)  # psi_recalled everywhere below: TD loss, target, actor
         q_optimizer.add_param_group({"params": list(sf.recall.parameters())})  # trained by the TD loss (L_psi)
         rb = ReplayBuffer(args.buffer_size, obs_dim, act_dim, args.n_step, args.gamma, args.seed)
         stateful = dict(actor=actor, sf=sf, target_actor=target_actor, target_heads=target_heads,
@@ -665,7 +661,7 @@ if __name__ == "__main__":
 
             # ALGO LOGIC: training.
             if global_step > args.learning_starts and global_step % args.train_frequency == 0:
-                sf.recall.set_mask(recall_mask(n_updates, args.num_consolidation_variables))  # updates done before
+                sf.recall.set_mask(consolidation.mask())  # updates done before
                 data = {k: torch.as_tensor(v, device=device) for k, v in rb.sample(args.batch_size).items()}
                 n_updates += 1
                 next_q_value = td_target(data, target_actor, sf, target_heads, w.detach(), args.policy_noise,

@@ -6,6 +6,7 @@ giving the SC script's numbers; the cached fp32 rows following the chain. The `s
 user runs them (one drift kind each), and one killed run resumed against its uninterrupted twin.
 """
 import copy
+import dataclasses
 import math
 import time
 
@@ -111,15 +112,19 @@ def test_the_differences_are_normalised_jointly_per_sample(name):
     torch.testing.assert_close(load_script(name).Recall.differences(chain), torch.stack([expected, expected], 1))
 
 
-def test_recall_mask_by_hand(xc, xf):
-    """mask[k] = 1 once more than T_{k-1} = 20 * 2^(k-1) updates are done: u_2 after 20, u_3 after 40, u_9 after 2560."""
+def test_recall_mask_and_scale_by_hand(xc, xf):
+    """The recall reads the chain's mask: mask[k] = 1 once more than T_{k-1} = 20 * 2^(k-1) updates are done (u_2
+    after 20, u_3 after 40, u_9 after 2560), none with --chain paper; its scale is u_2's pull on u_1 in that chain."""
+    chain = Consolidation([torch.zeros(3)], 9)
+    for done, expected in ((0, [1.0] + [0.0] * 8), (20, [1.0] + [0.0] * 8), (21, [1.0, 1.0] + [0.0] * 7),
+                           (41, [1.0] * 3 + [0.0] * 6), (2560, [1.0] * 8 + [0.0]), (2561, [1.0] * 9)):
+        chain.update_step = done
+        assert chain.mask().tolist() == expected
+    assert Consolidation([torch.zeros(3)], 9, chain="paper").mask().tolist() == [1.0] * 9
     for module in (xc, xf):
-        assert module.recall_mask(0, 9).tolist() == [1.0] + [0.0] * 8
-        assert module.recall_mask(20, 9).tolist() == [1.0] + [0.0] * 8
-        assert module.recall_mask(21, 9).tolist() == [1.0, 1.0] + [0.0] * 7
-        assert module.recall_mask(41, 9).tolist() == [1.0, 1.0, 1.0] + [0.0] * 6
-        assert module.recall_mask(2560, 9).tolist() == [1.0] * 8 + [0.0]
-        assert module.recall_mask(2561, 9).tolist() == [1.0] * 9
+        args = module.Args()
+        assert module.recall_scale(args) == pytest.approx(0.025)  # the authors' g / c_1 = 0.05 / 2
+        assert module.recall_scale(dataclasses.replace(args, chain="paper")) == pytest.approx(0.0625)  # g_12 / C_1
 
 
 @pytest.mark.parametrize("name", [CONTINUOUS, FOURROOMS])
