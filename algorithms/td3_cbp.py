@@ -1,9 +1,13 @@
-"""TD3 + continual backprop of the actor and critics (the paper's "TD3 + CBP") on a body whose mass drifts.
+"""TD3 + continual backprop of the actor and critic (the paper's "TD3 + CBP") on a body whose mass drifts.
 
-Twin Delayed DDPG (Fujimoto et al. 2018): twin critics, clipped double-Q target (min over the target critics),
-target policy smoothing, delayed actor and target updates; plus the n-step returns of the paper's base agent
-(Yarats et al. 2021). Paper Section 5 and Appendix "Experimental details: MuJoCo" (tables "MuJoCo Environment
-Specific Parameters", "Simple SF with Synaptic Consolidation Hyperparameters"); details in docs/continuous.md.
+The paper's "TD3" is the state-based DDPG of Yarats et al. (2021) with twin Q heads (paper Appendix "Experimental
+details: MuJoCo": "We broadly follow the same setup as Yarats et al. (2021)"): a critic trunk with two Q heads and a
+clipped double-Q target on the n-step return, y = R^(k) + gamma^k min_i Q'_i(s', a'); the actor's action is the mean
+of a TruncatedNormal (std 0.2); a' is a sample of the *current* actor with its noise clipped at 0.3. Unlike Fujimoto
+et al.'s TD3 (2018) there is no target actor, no delay (the actor and the target critic update at every update),
+exploration samples the policy's own distribution, and the actor maximises min(Q_1, Q_2) at a clipped sample.
+Paper Section 5; tables "MuJoCo Environment Specific Parameters", "Simple SF with Synaptic Consolidation
+Hyperparameters"; details in docs/continuous.md.
 
     python algorithms/td3_cbp.py --env-id humanoid --drift ou
     python algorithms/td3_cbp.py --env-id cheetah --hidden-dim 256 --batch-size 256 --total-timesteps 50000  # CPU
@@ -85,7 +89,7 @@ class Args:
     total_timesteps: Optional[int] = None
     """total env steps; None = the paper budget for the body (2M; humanoid 3M)"""
     learning_rate: float = 1e-4
-    """Adam learning rate of the actor and the critics"""
+    """Adam learning rate of the actor and the critic"""
     buffer_size: int = int(1e6)
     """replay memory size (transitions)"""
     gamma: float = 0.99
@@ -95,21 +99,17 @@ class Args:
     batch_size: int = 1024
     """minibatch size sampled from the replay memory"""
     hidden_dim: int = 1024
-    """width of every hidden layer (actor and critics)"""
+    """width of every hidden layer (actor and critic)"""
     n_step: int = 3
     """n of the n-step returns (built at sampling time; never across an episode end)"""
     learning_starts: int = 5000
     """env steps of uniformly random actions before learning starts"""
     train_frequency: int = 2
     """env steps between gradient updates"""
-    policy_frequency: int = 2
-    """critic updates per actor (and target) update, TD3's delay (CleanRL's counts env steps; this counts updates)"""
-    exploration_noise: float = 0.2
-    """std of the Gaussian exploration noise"""
-    policy_noise: float = 0.2
-    """std of the target policy smoothing noise"""
-    noise_clip: float = 0.3
-    """clip of the target policy smoothing noise"""
+    stddev: float = 0.2
+    """std of the policy's TruncatedNormal around the actor's mean (DrQ-v2's stddev_schedule, here constant)"""
+    stddev_clip: float = 0.3
+    """clip of that noise in the target's and the actor loss's sampled actions (exploration samples unclipped)"""
 
     # Continual backprop (paper Appendix "Continual Backprop"; Dohare et al. 2024; docs/cbp.md)
     cbp_replacement_rate: float = 1e-4
@@ -136,12 +136,12 @@ def validate(args):
     if args.env_id == envs.FOURROOMS:
         raise ValueError("this script is for the DeepMind Control bodies; four rooms has discrete actions")
     positive = ["total_timesteps", "buffer_size", "batch_size", "hidden_dim", "n_step", "train_frequency",
-                "policy_frequency", "eval_frequency", "eval_episodes", "learning_rate", "tau", "episodes_per_change"]
+                "eval_frequency", "eval_episodes", "learning_rate", "tau", "episodes_per_change"]
     positive += ["drift_period"] if args.drift_period is not None else []
     for name in positive:
         if not getattr(args, name) > 0:
             raise ValueError(f"--{name.replace('_', '-')} must be > 0, got {getattr(args, name)}")
-    for name in ["learning_starts", "exploration_noise", "policy_noise", "noise_clip", "checkpoint_frequency"]:
+    for name in ["learning_starts", "stddev", "stddev_clip", "checkpoint_frequency"]:
         if not getattr(args, name) >= 0:
             raise ValueError(f"--{name.replace('_', '-')} must be >= 0, got {getattr(args, name)}")
     if not args.learning_starts < args.total_timesteps:
@@ -214,26 +214,49 @@ class ReplayBuffer:
             getattr(self, name)[: len(state[name])] = state[name].numpy()
         self.pos, self.full, self.rng.bit_generator.state = state["pos"], state["full"], state["rng"]
 
-class QNetwork(nn.Module):
+class Critic(nn.Module):
+    """Twin Q heads on one trunk (Yarats et al. 2021, states): [obs, a] -> Linear -> LayerNorm -> Tanh, then
+    each head Linear -> ReLU -> Linear(1)."""
+
     def __init__(self, obs_dim, act_dim, hidden_dim):
         super().__init__()
-        self.net = nn.Sequential(nn.Linear(obs_dim + act_dim, hidden_dim), nn.ReLU(),
-                                 nn.Linear(hidden_dim, hidden_dim), nn.ReLU(), nn.Linear(hidden_dim, 1))
+        self.trunk = nn.Sequential(nn.Linear(obs_dim + act_dim, hidden_dim), nn.LayerNorm(hidden_dim), nn.Tanh())
+        self.heads = nn.ModuleList([nn.Sequential(nn.Linear(hidden_dim, hidden_dim), nn.ReLU(),
+                                                  nn.Linear(hidden_dim, 1)) for _ in range(2)])
 
     def forward(self, x, a):
-        return self.net(torch.cat([x, a], 1)).squeeze(-1)
+        """(Q_1(s, a), Q_2(s, a))."""
+        h = self.trunk(torch.cat([x, a], 1))
+        return tuple(head(h).squeeze(-1) for head in self.heads)
 
 
 class Actor(nn.Module):
-    """Deterministic policy in [-1, 1] (the bodies' action space)."""
+    """The policy's mean in [-1, 1] (the bodies' action space): Linear -> LayerNorm -> Tanh -> Linear -> ReLU ->
+    Linear -> tanh (Yarats et al. 2021); the policy is TruncatedNormal(mean, --stddev)."""
 
     def __init__(self, in_dim, act_dim, hidden_dim):
         super().__init__()
-        self.net = nn.Sequential(nn.Linear(in_dim, hidden_dim), nn.ReLU(), nn.Linear(hidden_dim, hidden_dim),
-                                 nn.ReLU(), nn.Linear(hidden_dim, act_dim), nn.Tanh())
+        self.trunk = nn.Sequential(nn.Linear(in_dim, hidden_dim), nn.LayerNorm(hidden_dim), nn.Tanh())
+        self.policy = nn.Sequential(nn.Linear(hidden_dim, hidden_dim), nn.ReLU(), nn.Linear(hidden_dim, act_dim))
 
     def forward(self, x):
-        return self.net(x)
+        return torch.tanh(self.policy(self.trunk(x)))
+
+
+class TruncatedNormal:
+    """N(mean, std^2) whose samples are clamped into [low + eps, high - eps] (Yarats et al. 2021's policy). The clamp
+    is straight-through: it changes the sample's value, not its gradient (d sample / d mean = 1 everywhere)."""
+
+    def __init__(self, mean, std, low=-1.0, high=1.0, eps=1e-6):
+        self.mean, self.std, self.low, self.high, self.eps = mean, std, low, high, eps
+
+    def sample(self, clip=None):
+        """mean + noise, noise = std * N(0, 1) clamped to [-clip, clip] if `clip`; then the straight-through clamp."""
+        noise = torch.randn_like(self.mean) * self.std
+        if clip is not None:
+            noise = noise.clamp(-clip, clip)
+        x = self.mean + noise
+        return x - x.detach() + x.detach().clamp(self.low + self.eps, self.high - self.eps)
 
 
 class ContinualBackprop:
@@ -274,24 +297,22 @@ class ContinualBackprop:
         vars(self).update(copy.deepcopy(state))
 
 
-def td_target(data, target_actor, qf1_target, qf2_target, policy_noise, noise_clip):
-    """TD3's clipped double-Q target with target policy smoothing, on the n-step return:
-    y = R^(k) + gamma^k min_i Q'_i(s_{t+k}, clip(pi'(s_{t+k}) + clip(eps, -c, c), -1, 1)),  eps ~ N(0, sigma^2)."""
+def td_target(data, actor, qf_target, stddev, stddev_clip):
+    """The clipped double-Q target on the n-step return, the next action sampled from the current actor (no target
+    actor): y = R^(k) + gamma^k min_i Q'_i(s_{t+k}, a'),  a' ~ TruncatedNormal(pi(s_{t+k}), stddev), noise clipped."""
     with torch.no_grad():
-        clipped_noise = (torch.randn_like(data["actions"]) * policy_noise).clamp(-noise_clip, noise_clip)
-        next_actions = (target_actor(data["next_obs"]) + clipped_noise).clamp(-1.0, 1.0)
-        qf1_next_target = qf1_target(data["next_obs"], next_actions)
-        qf2_next_target = qf2_target(data["next_obs"], next_actions)
+        next_actions = TruncatedNormal(actor(data["next_obs"]), stddev).sample(clip=stddev_clip)
+        qf1_next_target, qf2_next_target = qf_target(data["next_obs"], next_actions)
         min_qf_next_target = torch.min(qf1_next_target, qf2_next_target)
         return data["returns"] + data["discounts"] * min_qf_next_target
 
 
-def update_critics(data, next_q_value, qf1, qf2, q_optimizer):
-    """One Adam step on the critics' TD losses 0.5 (y - Q_i(s, a))^2 (paper Eq. 6, with Q in place of psi^T w)."""
-    qf1_a_values = qf1(data["obs"], data["actions"])
-    qf2_a_values = qf2(data["obs"], data["actions"])
-    qf1_loss = 0.5 * F.mse_loss(qf1_a_values, next_q_value)
-    qf2_loss = 0.5 * F.mse_loss(qf2_a_values, next_q_value)
+def update_critics(data, next_q_value, qf, q_optimizer):
+    """One Adam step on mse(Q_1, y) + mse(Q_2, y) (paper Eq. 6 with Q in place of psi^T w; the authors' loss has no
+    factor 0.5)."""
+    qf1_a_values, qf2_a_values = qf(data["obs"], data["actions"])
+    qf1_loss = F.mse_loss(qf1_a_values, next_q_value)
+    qf2_loss = F.mse_loss(qf2_a_values, next_q_value)
     qf_loss = qf1_loss + qf2_loss
 
     q_optimizer.zero_grad()
@@ -300,9 +321,11 @@ def update_critics(data, next_q_value, qf1, qf2, q_optimizer):
     return qf1_a_values.detach(), qf1_loss.detach(), qf2_loss.detach()
 
 
-def update_actor(data, actor, qf1, actor_optimizer):
-    """One Adam step of the actor on -Q_1(s, pi(s)) (the critics' gradients are cleared before their next step)."""
-    actor_loss = -qf1(data["obs"], actor(data["obs"])).mean()
+def update_actor(data, actor, qf, stddev, stddev_clip, actor_optimizer):
+    """One Adam step of the actor on -min_i Q_i(s, a), a a clipped sample of the policy at s (straight-through: the
+    gradient reaches the mean); the critic's gradients are cleared before its next step."""
+    actions = TruncatedNormal(actor(data["obs"]), stddev).sample(clip=stddev_clip)
+    actor_loss = -torch.min(*qf(data["obs"], actions)).mean()
     actor_optimizer.zero_grad()
     actor_loss.backward()
     actor_optimizer.step()
@@ -460,20 +483,19 @@ if __name__ == "__main__":
         obs_dim, act_dim = env.observation_space.shape[0], env.action_space.shape[0]
 
         actor = Actor(obs_dim, act_dim, args.hidden_dim).to(device)
-        qf1 = QNetwork(obs_dim, act_dim, args.hidden_dim).to(device)
-        qf2 = QNetwork(obs_dim, act_dim, args.hidden_dim).to(device)
-        target_actor, qf1_target, qf2_target = copy.deepcopy(actor), copy.deepcopy(qf1), copy.deepcopy(qf2)
-        q_optimizer = optim.Adam(list(qf1.parameters()) + list(qf2.parameters()), lr=args.learning_rate,
+        qf = Critic(obs_dim, act_dim, args.hidden_dim).to(device)
+        qf_target = copy.deepcopy(qf)  # the target critic only: the target action comes from the live actor
+        q_optimizer = optim.Adam(list(qf.parameters()), lr=args.learning_rate,
                                  capturable=args.cudagraphs)  # Adam's step count on the GPU, for CUDA graphs
         actor_optimizer = optim.Adam(list(actor.parameters()), lr=args.learning_rate, capturable=args.cudagraphs)
         rb = ReplayBuffer(args.buffer_size, obs_dim, act_dim, args.n_step, args.gamma, args.seed)
-        stateful = dict(actor=actor, qf1=qf1, qf2=qf2, target_actor=target_actor, qf1_target=qf1_target,
-                        qf2_target=qf2_target, q_optimizer=q_optimizer, actor_optimizer=actor_optimizer, rb=rb)
+        stateful = dict(actor=actor, qf=qf, qf_target=qf_target, q_optimizer=q_optimizer,
+                        actor_optimizer=actor_optimizer, rb=rb)
         if args.compile or args.cudagraphs:  # the same update functions, compiled (the plain ones are the reference)
             td_target, update_critics, update_actor = compiled = [
                 Compiled(fn, args.cudagraphs) for fn in (td_target, update_critics, update_actor)]
         stateful["cbp"] = cbp = ContinualBackprop(  # after the deepcopies: the targets follow by soft updates only
-            [(list(net.net), opt) for net, opt in ((qf1, q_optimizer), (qf2, q_optimizer), (actor, actor_optimizer))],
+            [(list(qf.heads[0]), q_optimizer), (list(qf.heads[1]), q_optimizer), (list(actor.policy), actor_optimizer)],
             args.cbp_replacement_rate, args.cbp_maturity, args.cbp_decay)
 
         def policy(obs):
@@ -488,10 +510,10 @@ if __name__ == "__main__":
         if device.type == "cpu" and max(args.hidden_dim, args.batch_size) >= 1024:  # the paper's sizes
             x, a, tic = torch.ones(args.batch_size, obs_dim), torch.ones(args.batch_size, act_dim), time.time()
             for _ in range(3):
-                qf1(x, a).sum().backward()
-            qf1.zero_grad()  # ~1.5 such timed passes an update (measured: humanoid, 2-core CPU)
+                torch.stack(qf(x, a)).sum().backward()
+            qf.zero_grad()  # ~2 such timed passes an update (the critic's step, and the actor's through the critic)
             updates = (args.total_timesteps - args.learning_starts) / args.train_frequency
-            estimate = (time.time() - tic) / 3 * 1.5 * updates
+            estimate = (time.time() - tic) / 3 * 2 * updates
             print(f"warning: paper-scale networks on the CPU: roughly {hms(estimate)} for {args.total_timesteps} "
                   f"steps; for a CPU run try --hidden-dim 256 --batch-size 256 --total-timesteps 50000",
                   file=sys.stderr)
@@ -525,9 +547,8 @@ if __name__ == "__main__":
                 action = env.action_space.sample()
             else:
                 with torch.no_grad():
-                    action = actor(torch.as_tensor(obs, device=device)[None])[0]
-                    action += torch.normal(0.0, args.exploration_noise, size=action.shape, device=device)
-                    action = action.clamp(-1.0, 1.0).cpu().numpy()
+                    mean = actor(torch.as_tensor(obs, device=device)[None])[0]
+                    action = TruncatedNormal(mean, args.stddev).sample().cpu().numpy()  # no clip of the noise
 
             next_obs, reward, terminated, truncated, info = env.step(action)
             rb.add(obs, next_obs, action, reward, terminated, truncated)
@@ -550,16 +571,13 @@ if __name__ == "__main__":
             if global_step > args.learning_starts and global_step % args.train_frequency == 0:
                 data = {k: torch.as_tensor(v, device=device) for k, v in rb.sample(args.batch_size).items()}
                 n_updates += 1
-                next_q_value = td_target(data, target_actor, qf1_target, qf2_target, args.policy_noise, args.noise_clip)
-                qf1_a_values, qf1_loss, qf2_loss = update_critics(data, next_q_value, qf1, qf2, q_optimizer)
+                next_q_value = td_target(data, actor, qf_target, args.stddev, args.stddev_clip)
+                qf1_a_values, qf1_loss, qf2_loss = update_critics(data, next_q_value, qf, q_optimizer)
                 cbp.step(q_optimizer)  # right after the critics' Adam step: the units of both critics
 
-                if n_updates % args.policy_frequency == 0:
-                    actor_loss = update_actor(data, actor, qf1, actor_optimizer)
-                    cbp.step(actor_optimizer)  # right after the actor's Adam step
-                    soft_update(actor, target_actor, args.tau)
-                    soft_update(qf1, qf1_target, args.tau)
-                    soft_update(qf2, qf2_target, args.tau)
+                actor_loss = update_actor(data, actor, qf, args.stddev, args.stddev_clip, actor_optimizer)  # no delay
+                cbp.step(actor_optimizer)  # right after the actor's Adam step
+                soft_update(qf, qf_target, args.tau)
 
                 if n_updates % 100 == 0:
                     logged = {"losses/qf1_values": qf1_a_values.mean(), "losses/qf1_loss": qf1_loss,
@@ -608,7 +626,7 @@ if __name__ == "__main__":
 
         if args.save_model and status == "ok":  # the live parameters (a copy: no view into anything larger)
             model = {name: {k: v.clone() for k, v in net.state_dict().items()}
-                     for name, net in (("actor", actor), ("qf1", qf1), ("qf2", qf2))}
+                     for name, net in (("actor", actor), ("qf", qf))}
             torch.save(model, run_dir / f"{args.exp_name}.pt")
             print(f"model saved to {run_dir / f'{args.exp_name}.pt'}", file=sys.stderr)
     except KeyboardInterrupt:  # a second Ctrl-C: stop now; the last checkpoint (if any) stays
