@@ -6,8 +6,9 @@ SF side (feature-task net and both SF heads; not the actor, not w) is the first 
 
 Q(s, a, w) = psi(s, a, w)^T w (paper Eq. 2), learned with two losses (Section 3.2, Eqs. 5-7):
   L_w   = 0.5 (r - phi_bar^T w)^2, phi_bar = h / |h| with a stop-gradient: trains only w (every 10 env steps);
-  L_psi = TD loss through Q_i = psi_i^T w with TD3's clipped double-Q target: trains the feature-task net and
-          the twin SF heads. The actor sees [obs, w/|w|] and maximises Q_1.
+  L_psi = TD loss through Q_i = psi_i^T w with the clipped double-Q target of td3.py (the paper's TD3: the next
+          action a clipped sample of the live actor): trains the feature-task net and the twin SF heads.
+  The actor sees [obs, w/|w|] and maximises min(Q_1, Q_2) at a clipped sample of its policy, at every update.
 Feature-task net [obs, w/|w|, a] -> Linear -> LayerNorm -> Tanh -> Linear(feature_dim) = h; SF heads h -> MLP ->
 psi_i (table "Simple SF with Synaptic Consolidation Hyperparameters"). The rest is td3.py; docs/continuous.md.
 
@@ -109,14 +110,10 @@ class Args:
     """env steps of uniformly random actions before learning starts"""
     train_frequency: int = 2
     """env steps between gradient updates"""
-    policy_frequency: int = 2
-    """critic updates per actor (and target) update, TD3's delay (CleanRL's counts env steps; this counts updates)"""
-    exploration_noise: float = 0.2
-    """std of the Gaussian exploration noise"""
-    policy_noise: float = 0.2
-    """std of the target policy smoothing noise"""
-    noise_clip: float = 0.3
-    """clip of the target policy smoothing noise"""
+    stddev: float = 0.2
+    """std of the policy's TruncatedNormal around the actor's mean (DrQ-v2's stddev_schedule, here constant)"""
+    stddev_clip: float = 0.3
+    """clip of that noise in the target's and the actor loss's sampled actions (exploration samples unclipped)"""
     feature_dim: int = 10
     """dimension of the features phi, the SFs psi and the reward weights w"""
     w_learning_rate: Optional[float] = None
@@ -159,7 +156,7 @@ def validate(args):
     if args.env_id == envs.FOURROOMS:
         raise ValueError("this script is for the DeepMind Control bodies; four rooms has discrete actions")
     positive = ["total_timesteps", "buffer_size", "batch_size", "hidden_dim", "n_step", "train_frequency",
-                "policy_frequency", "eval_frequency", "eval_episodes", "learning_rate", "tau", "episodes_per_change"]
+                "eval_frequency", "eval_episodes", "learning_rate", "tau", "episodes_per_change"]
     positive += ["drift_period"] if args.drift_period is not None else []
     positive += ["feature_dim", "w_learning_rate", "w_train_frequency"]
     positive += ["g12", "c1", "consolidation_lr"]
@@ -168,7 +165,7 @@ def validate(args):
     for name in positive:
         if not getattr(args, name) > 0:
             raise ValueError(f"--{name.replace('_', '-')} must be > 0, got {getattr(args, name)}")
-    for name in ["learning_starts", "exploration_noise", "policy_noise", "noise_clip", "checkpoint_frequency"]:
+    for name in ["learning_starts", "stddev", "stddev_clip", "checkpoint_frequency"]:
         if not getattr(args, name) >= 0:
             raise ValueError(f"--{name.replace('_', '-')} must be >= 0, got {getattr(args, name)}")
     if not args.learning_starts < args.total_timesteps:
@@ -264,15 +261,32 @@ class SFNetwork(nn.Module):
 
 
 class Actor(nn.Module):
-    """Deterministic policy in [-1, 1] (the bodies' action space)."""
+    """The policy's mean in [-1, 1] (the bodies' action space): Linear -> LayerNorm -> Tanh -> Linear -> ReLU ->
+    Linear -> tanh (Yarats et al. 2021); the policy is TruncatedNormal(mean, --stddev)."""
 
     def __init__(self, in_dim, act_dim, hidden_dim):
         super().__init__()
-        self.net = nn.Sequential(nn.Linear(in_dim, hidden_dim), nn.ReLU(), nn.Linear(hidden_dim, hidden_dim),
-                                 nn.ReLU(), nn.Linear(hidden_dim, act_dim), nn.Tanh())
+        self.trunk = nn.Sequential(nn.Linear(in_dim, hidden_dim), nn.LayerNorm(hidden_dim), nn.Tanh())
+        self.policy = nn.Sequential(nn.Linear(hidden_dim, hidden_dim), nn.ReLU(), nn.Linear(hidden_dim, act_dim))
 
     def forward(self, x):
-        return self.net(x)
+        return torch.tanh(self.policy(self.trunk(x)))
+
+
+class TruncatedNormal:
+    """N(mean, std^2) whose samples are clamped into [low + eps, high - eps] (Yarats et al. 2021's policy). The clamp
+    is straight-through: it changes the sample's value, not its gradient (d sample / d mean = 1 everywhere)."""
+
+    def __init__(self, mean, std, low=-1.0, high=1.0, eps=1e-6):
+        self.mean, self.std, self.low, self.high, self.eps = mean, std, low, high, eps
+
+    def sample(self, clip=None):
+        """mean + noise, noise = std * N(0, 1) clamped to [-clip, clip] if `clip`; then the straight-through clamp."""
+        noise = torch.randn_like(self.mean) * self.std
+        if clip is not None:
+            noise = noise.clamp(-clip, clip)
+        x = self.mean + noise
+        return x - x.detach() + x.detach().clamp(self.low + self.eps, self.high - self.eps)
 
 
 def actor_input(x, w):
@@ -280,13 +294,12 @@ def actor_input(x, w):
     return torch.cat([x, F.normalize(w.detach(), dim=0).expand(len(x), -1)], 1)
 
 
-def td_target(data, target_actor, sf, target_heads, w, policy_noise, noise_clip):
-    """TD3's clipped double-Q target on Q = psi^T w (paper Eqs. 2 and 7), on the n-step return: the target SF heads
-    on the live feature net's h(s_{t+k}, a', w/|w|), a' = clip(pi'(s_{t+k}) + clip(eps, -c, c), -1, 1);
-    y = R^(k) + gamma^k min_i psi'_i^T w."""
+def td_target(data, actor, sf, target_heads, w, stddev, stddev_clip):
+    """The clipped double-Q target on Q = psi^T w (paper Eqs. 2 and 7), on the n-step return: the target SF heads on
+    the live feature net's h(s_{t+k}, a', w/|w|), a' ~ TruncatedNormal(pi([s_{t+k}, w/|w|]), stddev), its noise
+    clipped (the live actor: no target actor); y = R^(k) + gamma^k min_i psi'_i^T w."""
     with torch.no_grad():
-        clipped_noise = (torch.randn_like(data["actions"]) * policy_noise).clamp(-noise_clip, noise_clip)
-        next_actions = (target_actor(actor_input(data["next_obs"], w)) + clipped_noise).clamp(-1.0, 1.0)
+        next_actions = TruncatedNormal(actor(actor_input(data["next_obs"], w)), stddev).sample(clip=stddev_clip)
         qf1_next_target, qf2_next_target = sf(data["next_obs"], next_actions, w, target_heads)
         min_qf_next_target = torch.min(qf1_next_target, qf2_next_target)
         return data["returns"] + data["discounts"] * min_qf_next_target
@@ -321,9 +334,11 @@ def update_w(data, sf, actor, w, w_optimizer):
     return reward_loss.detach()
 
 
-def update_actor(data, actor, sf, w, actor_optimizer):
-    """One Adam step of the actor on -Q_1(s, pi([s, w/|w|])) (the SF side's gradients are cleared before its step)."""
-    actor_loss = -sf(data["obs"], actor(actor_input(data["obs"], w)), w.detach(), sf.heads[:1])[0].mean()
+def update_actor(data, actor, sf, w, stddev, stddev_clip, actor_optimizer):
+    """One Adam step of the actor on -min_i Q_i(s, a, w), a a clipped sample of the policy at [s, w/|w|]
+    (straight-through: the gradient reaches the mean); the SF side's gradients are cleared before its step."""
+    actions = TruncatedNormal(actor(actor_input(data["obs"], w)), stddev).sample(clip=stddev_clip)
+    actor_loss = -torch.min(*sf(data["obs"], actions, w.detach())).mean()
     actor_optimizer.zero_grad()
     actor_loss.backward()
     actor_optimizer.step()
@@ -486,7 +501,7 @@ if __name__ == "__main__":
         actor = Actor(obs_dim + args.feature_dim, act_dim, args.hidden_dim).to(device)
         sf = SFNetwork(obs_dim, act_dim, args.feature_dim, args.hidden_dim).to(device)
         w = nn.Parameter(torch.randn(args.feature_dim, device=device))  # reward weights, N(0, I)
-        target_actor, target_heads = copy.deepcopy(actor), copy.deepcopy(sf.heads)  # no target feature net
+        target_heads = copy.deepcopy(sf.heads)  # no target feature net, no target actor
         q_optimizer = optim.Adam(list(sf.parameters()), lr=args.learning_rate,
                                  capturable=args.cudagraphs)  # Adam's step count on the GPU, for CUDA graphs
         actor_optimizer = optim.Adam(list(actor.parameters()), lr=args.learning_rate, capturable=args.cudagraphs)
@@ -495,7 +510,7 @@ if __name__ == "__main__":
                                       args.consolidation_lr,  # the SF side, after the deepcopies; not w
                                       fused=args.compile)  # --compile: the chain step as one compiled pass
         rb = ReplayBuffer(args.buffer_size, obs_dim, act_dim, args.n_step, args.gamma, args.seed)
-        stateful = dict(actor=actor, sf=sf, target_actor=target_actor, target_heads=target_heads,
+        stateful = dict(actor=actor, sf=sf, target_heads=target_heads,
                         q_optimizer=q_optimizer, actor_optimizer=actor_optimizer, w_optimizer=w_optimizer, rb=rb)
         if args.compile or args.cudagraphs:  # the same update functions, compiled (the plain ones are the reference)
             td_target, update_sf, update_w, update_actor = compiled = [
@@ -552,9 +567,8 @@ if __name__ == "__main__":
                 action = env.action_space.sample()
             else:
                 with torch.no_grad():
-                    action = actor(actor_input(torch.as_tensor(obs, device=device)[None], w))[0]
-                    action += torch.normal(0.0, args.exploration_noise, size=action.shape, device=device)
-                    action = action.clamp(-1.0, 1.0).cpu().numpy()
+                    mean = actor(actor_input(torch.as_tensor(obs, device=device)[None], w))[0]
+                    action = TruncatedNormal(mean, args.stddev).sample().cpu().numpy()  # no clip of the noise
 
             next_obs, reward, terminated, truncated, info = env.step(action)
             rb.add(obs, next_obs, action, reward, terminated, truncated)
@@ -577,16 +591,13 @@ if __name__ == "__main__":
             if global_step > args.learning_starts and global_step % args.train_frequency == 0:
                 data = {k: torch.as_tensor(v, device=device) for k, v in rb.sample(args.batch_size).items()}
                 n_updates += 1
-                next_q_value = td_target(data, target_actor, sf, target_heads, w.detach(), args.policy_noise,
-                                         args.noise_clip)
+                next_q_value = td_target(data, actor, sf, target_heads, w.detach(), args.stddev, args.stddev_clip)
                 qf1_a_values, qf1_loss, qf2_loss = update_sf(data, next_q_value, sf, w, q_optimizer, consolidation)
                 if global_step % args.w_train_frequency == 0:
                     reward_loss = update_w(data, sf, actor, w, w_optimizer)
 
-                if n_updates % args.policy_frequency == 0:
-                    actor_loss = update_actor(data, actor, sf, w, actor_optimizer)
-                    soft_update(actor, target_actor, args.tau)
-                    soft_update(sf.heads, target_heads, args.tau)
+                actor_loss = update_actor(data, actor, sf, w, args.stddev, args.stddev_clip, actor_optimizer)
+                soft_update(sf.heads, target_heads, args.tau)
 
                 if n_updates % 100 == 0:
                     logged = {"losses/qf1_values": qf1_a_values.mean(), "losses/qf1_loss": qf1_loss,
