@@ -7,8 +7,10 @@ shared by the checks through a module-level cache.
 import copy
 import inspect
 import math
+import runpy
 import shutil
 import signal
+import sys
 import time
 
 import numpy as np
@@ -67,88 +69,193 @@ def assert_changed(before, after):
 
 
 # ---------------------------------------------------------------------------------------------------------------
-# TD3's update, by hand
+# The paper's TD3 (Yarats et al. 2021's DDPG with twin Q heads), by hand
 # ---------------------------------------------------------------------------------------------------------------
+EPS = 1e-6  # the TruncatedNormal's margin inside [-1, 1]
+
+
 def td3_nets(module, seed=0):
     torch.manual_seed(seed)
-    actor, qf1, qf2 = module.Actor(3, 2, 8), module.QNetwork(3, 2, 8), module.QNetwork(3, 2, 8)
-    return actor, qf1, qf2, copy.deepcopy(actor), copy.deepcopy(qf1), copy.deepcopy(qf2)
+    actor, qf = module.Actor(3, 2, 8), module.Critic(3, 2, 8)
+    return actor, qf, copy.deepcopy(qf)
 
 
-def test_td3_target_is_the_clipped_double_q_of_the_target_nets(td3):
-    actor, qf1, qf2, target_actor, qf1_target, qf2_target = td3_nets(td3)
-    for p in qf2_target.parameters():  # make the two target critics disagree clearly
+def actor_by_hand(actor, x):
+    """tanh(L3 relu(L2 tanh(LayerNorm(L1 x)))), from the modules' parameters."""
+    (l1, ln, _), (l2, _, l3) = actor.trunk, actor.policy
+    h = torch.tanh(F.layer_norm(F.linear(x, l1.weight, l1.bias), (len(ln.weight),), ln.weight, ln.bias))
+    return torch.tanh(F.linear(F.relu(F.linear(h, l2.weight, l2.bias)), l3.weight, l3.bias))
+
+
+def critic_by_hand(qf, x, a):
+    """(Q_1, Q_2): one trunk tanh(LayerNorm(L [x, a])), each head L2 relu(L1 h)."""
+    l0, ln, _ = qf.trunk
+    h = torch.tanh(F.layer_norm(F.linear(torch.cat([x, a], 1), l0.weight, l0.bias), (len(ln.weight),), ln.weight,
+                                ln.bias))
+    return [F.linear(F.relu(F.linear(h, l1.weight, l1.bias)), l2.weight, l2.bias)[:, 0] for l1, _, l2 in qf.heads]
+
+
+def clipped_sample_by_hand(mean, std, clip, seed):
+    """mean + clip(std z, -clip, clip), z the N(0, 1) draws torch makes after manual_seed(seed), into [-1, 1]."""
+    torch.manual_seed(seed)
+    noise = std * torch.randn(mean.shape)
+    noise = noise if clip is None else noise.clamp(-clip, clip)
+    return (mean + noise).clamp(-1 + EPS, 1 - EPS)
+
+
+def disagree(qf):
+    for p in qf.heads[1].parameters():  # make the two heads disagree clearly
         p.data.mul_(3.0)
+    return qf
+
+
+def test_truncated_normal_clips_the_noise_then_the_action_with_a_straight_through_gradient(td3):
+    mean = torch.tensor([[0.0, 0.95], [-0.99, 0.5], [0.2, -0.1]], requires_grad=True)
+    torch.manual_seed(4)
+    x = td3.TruncatedNormal(mean, 10.0).sample(clip=0.3)
+    expected = clipped_sample_by_hand(mean.detach(), 10.0, 0.3, seed=4)
+    torch.testing.assert_close(x.detach(), expected, rtol=0, atol=0)
+    assert ((x - mean).abs() <= 0.3 + 1e-6).all() and (x.abs() <= 1 - EPS).all()
+    assert (x.detach() == 1 - EPS).any() or (x.detach() == -1 + EPS).any()  # the [-1, 1] clamp did act
+    x.sum().backward()  # straight-through: d x / d mean = 1 even where the clamp acted
+    torch.testing.assert_close(mean.grad, torch.ones_like(mean), rtol=0, atol=0)
+    # exploration: no clip of the noise (std 10: most samples land on the bounds)
+    torch.manual_seed(5)
+    x = td3.TruncatedNormal(torch.zeros(1000, 2), 10.0).sample()
+    torch.testing.assert_close(x, clipped_sample_by_hand(torch.zeros(1000, 2), 10.0, None, seed=5), rtol=0, atol=0)
+    assert (x.abs() <= 1 - EPS).all() and (x.abs() > 0.3).float().mean() > 0.9
+    # std sets the spread: at std 0.2 unclipped noise has std ~0.2
+    torch.manual_seed(6)
+    assert abs(td3.TruncatedNormal(torch.zeros(20_000), 0.2).sample().std().item() - 0.2) < 0.01
+
+
+def test_evaluation_takes_the_mean_and_exploration_samples(td3):
+    """The deterministic policy is the actor's output (the TruncatedNormal's mean); acting samples it."""
+    actor, *_ = td3_nets(td3)
+    x = torch.randn(4, 3)
+    torch.testing.assert_close(actor(x), actor_by_hand(actor, x))
+    for script in CONTINUOUS:
+        source = (ROOT / "algorithms" / f"{script}.py").read_text()
+        start = source.index("        def policy(obs):")
+        policy = source[start:source.index("\n\n", start)]
+        assert "actor(" in policy and "TruncatedNormal" not in policy, script  # evaluation: the mean
+        start = source.index("                mean = actor(")
+        acting = source[start:source.index("            next_obs, reward", start)]
+        assert "TruncatedNormal(mean, args.stddev).sample()" in acting, script  # exploration: unclipped sample
+
+
+def test_td3_target_is_the_min_of_the_target_heads_at_a_clipped_sample_of_the_live_actor(td3):
+    actor, qf, qf_target = td3_nets(td3)
+    disagree(qf_target)
     data = batch()
-    y = td3.td_target(data, target_actor, qf1_target, qf2_target, policy_noise=0.5, noise_clip=0.0)  # no noise
-    a_next = target_actor(data["next_obs"])
-    q1, q2 = qf1_target(data["next_obs"], a_next), qf2_target(data["next_obs"], a_next)
-    assert (q1 != q2).all()
-    torch.testing.assert_close(y, data["returns"] + data["discounts"] * torch.minimum(q1, q2))
+    torch.manual_seed(1)
+    y = td3.td_target(data, actor, qf_target, 0.5, 0.3)
+    with torch.no_grad():
+        a_next = clipped_sample_by_hand(actor_by_hand(actor, data["next_obs"]), 0.5, 0.3, seed=1)
+        q1, q2 = critic_by_hand(qf_target, data["next_obs"], a_next)
+    assert (q1 != q2).all() and (q1 < q2).any() and (q2 < q1).any()
+    expected = data["returns"] + data["discounts"] * torch.minimum(q1, q2)  # y = r_n + gamma^n min(Q1', Q2')
+    torch.testing.assert_close(y, expected)
     assert not y.requires_grad
-    # smoothing noise: clipped to +-c, then the action to [-1, 1]
-    torch.manual_seed(1)
-    y_noisy = td3.td_target(data, target_actor, qf1_target, qf2_target, policy_noise=10.0, noise_clip=0.3)
-    torch.manual_seed(1)
-    noise = (torch.randn_like(data["actions"]) * 10.0).clamp(-0.3, 0.3)
-    a_noisy = (a_next + noise).clamp(-1, 1)
-    expected = torch.minimum(qf1_target(data["next_obs"], a_noisy), qf2_target(data["next_obs"], a_noisy))
-    torch.testing.assert_close(y_noisy, data["returns"] + data["discounts"] * expected)
+    torch.manual_seed(1)  # the online critic is not the target's: another y
+    assert not torch.allclose(td3.td_target(data, actor, qf, 0.5, 0.3), y)
 
 
-def test_td3_critic_update_is_one_adam_step_on_half_mse_and_touches_only_the_critics(td3):
-    actor, qf1, qf2, *_ = td3_nets(td3)
-    ref1, ref2, actor_before = copy.deepcopy(qf1), copy.deepcopy(qf2), params(actor)
-    opt = torch.optim.Adam([*qf1.parameters(), *qf2.parameters()], lr=1e-2)
-    ref_opt = torch.optim.Adam([*ref1.parameters(), *ref2.parameters()], lr=1e-2)
+def test_td3_critic_update_is_one_adam_step_on_mse_q1_plus_mse_q2_and_touches_only_the_critic(td3):
+    actor, qf, _ = td3_nets(td3)
+    disagree(qf)
+    ref, actor_before = copy.deepcopy(qf), params(actor)
+    opt, ref_opt = torch.optim.Adam(qf.parameters(), lr=1e-2), torch.optim.Adam(ref.parameters(), lr=1e-2)
     data, y = batch(), torch.randn(6)
-    q1, loss1, loss2 = td3.update_critics(data, y, qf1, qf2, opt)
-    torch.testing.assert_close(loss1, 0.5 * ((ref1(data["obs"], data["actions"]) - y) ** 2).mean())  # Eq. 6
-    torch.testing.assert_close(loss2, 0.5 * ((ref2(data["obs"], data["actions"]) - y) ** 2).mean())
-    torch.testing.assert_close(q1, ref1(data["obs"], data["actions"]))
-    ref_loss = 0.5 * F.mse_loss(ref1(data["obs"], data["actions"]), y) + 0.5 * F.mse_loss(ref2(data["obs"],
-                                                                                            data["actions"]), y)
+    q1, loss1, loss2 = td3.update_critics(data, y, qf, opt)
+    r1, r2 = critic_by_hand(ref, data["obs"], data["actions"])
+    torch.testing.assert_close(loss1, ((r1 - y) ** 2).mean())  # the authors' mse: no factor 0.5
+    torch.testing.assert_close(loss2, ((r2 - y) ** 2).mean())
+    torch.testing.assert_close(q1, r1.detach())
     ref_opt.zero_grad()
-    ref_loss.backward()
+    (((r1 - y) ** 2).mean() + ((r2 - y) ** 2).mean()).backward()
     ref_opt.step()
-    assert_same(params(qf1, qf2), params(ref1, ref2))
+    assert_same(params(qf), params(ref))
     assert_same(params(actor), actor_before)
 
 
-def test_td3_actor_update_ascends_q1_and_steps_only_the_actor(td3):
-    actor, qf1, qf2, *_ = td3_nets(td3)
-    ref_actor, critics_before = copy.deepcopy(actor), params(qf1, qf2)
+def test_td3_actor_update_ascends_min_q_at_a_clipped_sample_and_steps_only_the_actor(td3):
+    actor, qf, _ = td3_nets(td3)
+    disagree(qf)
+    ref_actor, critic_before = copy.deepcopy(actor), params(qf)
     opt, ref_opt = torch.optim.Adam(actor.parameters(), lr=1e-2), torch.optim.Adam(ref_actor.parameters(), lr=1e-2)
     data = batch()
-    loss = td3.update_actor(data, actor, qf1, opt)
-    ref_loss = -qf1(data["obs"], ref_actor(data["obs"])).mean()  # Q_1 only
+    torch.manual_seed(2)
+    loss = td3.update_actor(data, actor, qf, 0.5, 0.3, opt)
+    mean = actor_by_hand(ref_actor, data["obs"])
+    a = clipped_sample_by_hand(mean.detach(), 0.5, 0.3, seed=2)
+    a = mean + (a - mean).detach()  # the sample's gradient is the mean's (straight-through)
+    q1, q2 = critic_by_hand(qf, data["obs"], a)
+    assert (q1 < q2).any() and (q2 < q1).any()  # the min picks each head somewhere
+    ref_loss = -torch.minimum(q1, q2).mean()
     torch.testing.assert_close(loss, ref_loss.detach())
     ref_opt.zero_grad()
     ref_loss.backward()
     ref_opt.step()
     assert_same(params(actor), params(ref_actor))
-    assert_same(params(qf1, qf2), critics_before)
+    assert_same(params(qf), critic_before)
+
+
+CONTINUOUS = ("td3", "td3_sc", "td3_ewc", "td3_cbp", "td3_plast", "sf", "sf_sc", "sf_ewc", "sf_sc_xattn")
+
+
+@pytest.mark.parametrize("script", CONTINUOUS)
+def test_soft_update_moves_the_target_one_percent_towards_the_online_net(script):
+    """target <- (1 - tau) target + tau online at tau = 0.01, the online net untouched."""
+    module = load_script(script)
+    online, target = torch.nn.Linear(2, 3), torch.nn.Linear(2, 3)
+    with torch.no_grad():
+        for p, tp in zip(online.parameters(), target.parameters()):
+            p.fill_(1.0)
+            tp.copy_(torch.arange(tp.numel(), dtype=torch.float32).view_as(tp))
+    before = params(target)
+    module.soft_update(online, target, module.Args().tau)
+    assert module.Args().tau == 0.01
+    for tp, b in zip(target.parameters(), before):
+        torch.testing.assert_close(tp.detach(), 0.99 * b + 0.01 * 1.0)
+    assert all((p == 1.0).all() for p in online.parameters())
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("script", CONTINUOUS)
+def test_actor_and_target_critic_update_at_every_update(script, tmp_path, monkeypatch):
+    """No delay: run in-process for 60 updates; the critic and the actor each take one Adam step per update and the
+    target critic one soft update (tau = 0.01) per update."""
+    original, soft = torch.Tensor.lerp_, []
+    monkeypatch.setattr(torch.Tensor, "lerp_", lambda t, end, weight: soft.append(weight) or original(t, end, weight))
+    monkeypatch.setattr(sys, "argv", [script, "--env-id", "cheetah", "--total-timesteps", "620", "--learning-starts",
+                                      "500", "--batch-size", "8", "--hidden-dim", "8", "--buffer-size", "1000",
+                                      "--eval-frequency", "1000", "--eval-episodes", "1", "--checkpoint-frequency",
+                                      "0", "--no-progress", "--runs-dir", str(tmp_path)])
+    run = runpy.run_path(str(ROOT / "algorithms" / f"{script}.py"), run_name="__main__")
+    assert run["n_updates"] == 60
+    target = run["qf_target"] if "qf_target" in run else run["target_heads"]
+    assert soft.count(0.01) == 60 * len(list(target.parameters()))  # one soft update per update
+    for net, opt in ((run["actor"], run["actor_optimizer"]), (run.get("qf", run.get("sf")), run["q_optimizer"])):
+        assert int(opt.state[next(net.parameters())]["step"]) == 60  # one Adam step per update
 
 
 def test_td3_sc_critic_update_is_the_gradient_step_then_the_chain_step():
     """The order of Algorithm 1: u_1^{t+1/2} from Adam, then Eqs. 12-14 (reversing the two fails this test)."""
     td3_sc = load_script("td3_sc")
-    actor, qf1, qf2, *_ = td3_nets(td3_sc)
-    ref1, ref2 = copy.deepcopy(qf1), copy.deepcopy(qf2)
-    opt = torch.optim.Adam([*qf1.parameters(), *qf2.parameters()], lr=1e-2)
-    ref_opt = torch.optim.Adam([*ref1.parameters(), *ref2.parameters()], lr=1e-2)
-    cons, ref_cons = Consolidation([*qf1.parameters(), *qf2.parameters()], 3), \
-        Consolidation([*ref1.parameters(), *ref2.parameters()], 3)
+    actor, qf, _ = td3_nets(td3_sc)
+    ref = copy.deepcopy(qf)
+    opt, ref_opt = torch.optim.Adam(qf.parameters(), lr=1e-2), torch.optim.Adam(ref.parameters(), lr=1e-2)
+    cons, ref_cons = Consolidation(list(qf.parameters()), 3), Consolidation(list(ref.parameters()), 3)
     for seed in range(3):
         data, y = batch(seed=seed), torch.randn(6)
-        td3_sc.update_critics(data, y, qf1, qf2, opt, cons)
-        ref_loss = 0.5 * F.mse_loss(ref1(data["obs"], data["actions"]), y) + \
-            0.5 * F.mse_loss(ref2(data["obs"], data["actions"]), y)
+        td3_sc.update_critics(data, y, qf, opt, cons)
+        ref_loss = sum(((q - y) ** 2).mean() for q in critic_by_hand(ref, data["obs"], data["actions"]))
         ref_opt.zero_grad()
         ref_loss.backward()
         ref_opt.step()
         ref_cons.step()
-    assert_same(params(qf1, qf2), params(ref1, ref2))
+    assert_same(params(qf), params(ref))
     torch.testing.assert_close(cons.rows(), ref_cons.rows(), rtol=0, atol=0)
     assert (cons.distances() > 0).all()
 
@@ -160,17 +267,20 @@ def sf_nets(module, seed=0):
     torch.manual_seed(seed)
     actor, net = module.Actor(3 + 4, 2, 8), module.SFNetwork(3, 2, 4, 8)
     w = torch.nn.Parameter(torch.randn(4))
-    return actor, net, w, copy.deepcopy(actor), copy.deepcopy(net.heads)
+    return actor, net, w, copy.deepcopy(net.heads)
 
 
 def test_sf_target_is_the_clipped_double_q_of_the_target_heads_on_the_live_features(sf):
-    actor, net, w, target_actor, target_heads = sf_nets(sf)
+    actor, net, w, target_heads = sf_nets(sf)
     for p in target_heads[1].parameters():
         p.data.mul_(3.0)
     data = batch()
-    y = sf.td_target(data, target_actor, net, target_heads, w.detach(), policy_noise=0.5, noise_clip=0.0)
+    torch.manual_seed(1)
+    y = sf.td_target(data, actor, net, target_heads, w.detach(), 0.5, 0.3)
     w_unit = w.detach() / w.detach().norm()
-    a_next = target_actor(torch.cat([data["next_obs"], w_unit.expand(6, -1)], 1))
+    with torch.no_grad():  # a clipped sample of the live actor at [s', w/|w|] (no target actor)
+        mean = actor_by_hand(actor, torch.cat([data["next_obs"], w_unit.expand(6, -1)], 1))
+        a_next = clipped_sample_by_hand(mean, 0.5, 0.3, seed=1)
     h = net.feature_task(torch.cat([data["next_obs"], w_unit.expand(6, -1), a_next], 1))  # live feature net
     q1, q2 = target_heads[0](h) @ w.detach(), target_heads[1](h) @ w.detach()  # Q = psi^T w (Eq. 2)
     torch.testing.assert_close(y, data["returns"] + data["discounts"] * torch.minimum(q1, q2))
@@ -214,14 +324,26 @@ def test_sf_reward_loss_trains_only_w_through_stop_gradient_features(sf):
     assert_same(params(net, actor), before)
 
 
-def test_sf_actor_update_ascends_q1_and_steps_only_the_actor(sf):
+def test_sf_actor_update_ascends_min_q_at_a_clipped_sample_and_steps_only_the_actor(sf):
     actor, net, w, *_ = sf_nets(sf)
+    data, w_unit = batch(), w.detach() / w.detach().norm()
+    mean = actor_by_hand(actor, torch.cat([data["obs"], w_unit.expand(6, -1)], 1))
+    a = mean + (clipped_sample_by_hand(mean.detach(), 0.5, 0.3, seed=2) - mean).detach()  # straight-through
+    h = net.feature_task(torch.cat([data["obs"], w_unit.expand(6, -1), a], 1))
+    with torch.no_grad():  # shift psi_2 along w so that each head is the smaller one on some rows
+        gap = (net.heads[1](h) @ w - net.heads[0](h) @ w).median()
+        net.heads[1][-1].bias.sub_(gap * w / w.norm() ** 2)
     ref_actor, sf_before = copy.deepcopy(actor), params(net)
     opt, ref_opt = torch.optim.Adam(actor.parameters(), lr=1e-2), torch.optim.Adam(ref_actor.parameters(), lr=1e-2)
-    data = batch()
-    sf.update_actor(data, actor, net, w, opt)
-    w_unit = w.detach() / w.detach().norm()
-    ref_loss = -net(data["obs"], ref_actor(torch.cat([data["obs"], w_unit.expand(6, -1)], 1)), w.detach())[0].mean()
+    torch.manual_seed(2)
+    loss = sf.update_actor(data, actor, net, w, 0.5, 0.3, opt)
+    mean = actor_by_hand(ref_actor, torch.cat([data["obs"], w_unit.expand(6, -1)], 1))
+    a = mean + (clipped_sample_by_hand(mean.detach(), 0.5, 0.3, seed=2) - mean).detach()
+    h = net.feature_task(torch.cat([data["obs"], w_unit.expand(6, -1), a], 1))
+    q1, q2 = net.heads[0](h) @ w.detach(), net.heads[1](h) @ w.detach()
+    assert (q1 < q2).any() and (q2 < q1).any()
+    ref_loss = -torch.minimum(q1, q2).mean()
+    torch.testing.assert_close(loss, ref_loss.detach())
     ref_opt.zero_grad()
     ref_loss.backward()
     ref_opt.step()
@@ -344,7 +466,7 @@ def test_progress_eta_uses_the_rate_of_the_current_phase(td3):
 
 def test_buffer_and_loop_code_shared(td3, sf):
     """td3.py and sf.py share the buffer, the actor, the evaluation, checkpointing and the progress line."""
-    for name in ("ReplayBuffer", "Actor", "evaluate", "write_summary", "soft_update", "paper_budget",
+    for name in ("ReplayBuffer", "Actor", "TruncatedNormal", "evaluate", "write_summary", "soft_update", "paper_budget",
                  "save_checkpoint", "Progress", "hms", "fail"):
         assert inspect.getsource(getattr(td3, name)) == inspect.getsource(getattr(sf, name)), name
 
@@ -442,7 +564,7 @@ def test_banner_and_last_line(script, tmp_path_factory):
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("script,saved", [("td3_sc", ("actor", "qf1", "qf2")), ("sf_sc", ("actor", "sf", "w"))])
+@pytest.mark.parametrize("script,saved", [("td3_sc", ("actor", "qf")), ("sf_sc", ("actor", "sf", "w"))])
 def test_save_model_holds_the_live_parameters_only(script, saved, tmp_path_factory):
     _, run_dir, _ = tiny_run(script, "periodic", tmp_path_factory, ["--save-model"])
     path = run_dir / f"{script}.pt"
@@ -529,9 +651,9 @@ def test_ctrl_c_checkpoints_says_how_to_resume_and_resumes(uninterrupted, tmp_pa
 
 @pytest.mark.slow
 def test_sc_checkpoint_holds_the_chain_of_exactly_the_right_params(uninterrupted, tmp_path):
-    """SF+SC consolidates the feature-task net and both SF heads (not the actor, not w); TD3+SC both critics:
+    """SF+SC consolidates the feature-task net and both SF heads (not the actor, not w); TD3+SC the critic:
     row 0 of the checkpointed chain is exactly those live parameters."""
-    for script, side in (("sf_sc", ["sf"]), ("td3_sc", ["qf1", "qf2"])):
+    for script, side in (("sf_sc", ["sf"]), ("td3_sc", ["qf"])):
         process, run_dir = start_and_wait_for_checkpoint(script, tmp_path / script)
         checkpoint = torch.load(run_dir / "checkpoint.pt", weights_only=False)
         process.kill()
