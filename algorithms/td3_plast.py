@@ -234,15 +234,14 @@ class InjectedHead(nn.Module):
 
 
 def inject(networks):
-    """Inject the last nn.Linear of each (net, its target or None: same theta1', optimizer); returns the new heads."""
+    """Inject the last nn.Linear of each (net, its target net: same theta1', optimizer); returns the online heads."""
     heads = []
     for net, target, optimizer in networks:
         name = [name for name, module in net.named_modules() if isinstance(module, nn.Linear)][-1]
         parent, _, child = name.rpartition(".")
         heads.append(head := InjectedHead(net.get_submodule(name)))
         net.get_submodule(parent).register_module(child, head)
-        if target is not None:
-            target.get_submodule(parent).register_module(child, InjectedHead(target.get_submodule(name), head.theta1))
+        target.get_submodule(parent).register_module(child, InjectedHead(target.get_submodule(name), head.theta1))
         optimizer.add_param_group({"params": list(head.theta1.parameters())})  # Adam skips theta, theta2' (no grad)
     return heads
 
@@ -490,8 +489,8 @@ if __name__ == "__main__":
             td_target, update_critics, update_actor = compiled = [
                 Compiled(fn, args.cudagraphs) for fn in (td_target, update_critics, update_actor)]
         injected, injection_step = False, int(args.injection_fraction * args.total_timesteps)
-        networks = [(qf.heads[0], qf_target.heads[0], q_optimizer), (qf.heads[1], qf_target.heads[1], q_optimizer)]
-        networks += [(actor.policy, None, actor_optimizer)] if args.inject_actor else []  # no target actor
+        networks = [(head, target, q_optimizer) for head, target in zip(qf.heads, qf_target.heads)]
+        networks += [(actor.policy, copy.deepcopy(actor.policy), actor_optimizer)] if args.inject_actor else []
 
         def policy(obs):
             with torch.no_grad():
