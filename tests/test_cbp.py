@@ -75,13 +75,18 @@ def test_validate_refuses_cbp_values_that_cannot_work(name, td3_cbp, dqn_cbp):
 # Which units, and the utility by hand
 # ---------------------------------------------------------------------------------------------------------------
 def test_units_of_the_scripts_networks(td3_cbp, dqn_cbp):
-    """TD3: the two hidden layers of the actor and of each critic; DQN: the four conv layers (the last one read by
-    the encoder's Linear through Flatten), the encoder's rep layer and the head's hidden layers."""
-    actor, qf = td3_cbp.Actor(3, 2, 8), td3_cbp.QNetwork(3, 2, 8)
+    """TD3: the ReLU layers, i.e. each Q head's hidden layer and the actor's (the LayerNorm + Tanh trunks are not
+    replaced: docs/cbp.md); DQN: the four conv layers (the last one read by the encoder's Linear through Flatten),
+    the encoder's rep layer and the head's hidden layers."""
+    actor, qf = td3_cbp.Actor(3, 2, 8), td3_cbp.Critic(3, 2, 8)
     opt = torch.optim.Adam(qf.parameters())
-    cbp = td3_cbp.ContinualBackprop([(list(actor.net), opt), (list(qf.net), opt)], 1e-4, 1000, 0.99)
-    assert [(a, r) for a, _, r, _ in cbp.layers] == [(actor.net[0], actor.net[2]), (actor.net[2], actor.net[4]),
-                                                     (qf.net[0], qf.net[2]), (qf.net[2], qf.net[4])]
+    nets = [(list(qf.heads[0]), opt), (list(qf.heads[1]), opt), (list(actor.policy), opt)]  # as td3_cbp.py builds it
+    cbp = td3_cbp.ContinualBackprop(nets, 1e-4, 1000, 0.99)
+    assert [(a, r) for a, _, r, _ in cbp.layers] == [(qf.heads[0][0], qf.heads[0][2]), (qf.heads[1][0], qf.heads[1][2]),
+                                                     (actor.policy[0], actor.policy[2])]
+    source = inspect.getsource(td3_cbp).replace(" ", "")
+    assert "[(list(qf.heads[0]),q_optimizer),(list(qf.heads[1]),q_optimizer),(list(actor.policy),actor_optimizer)]" \
+        in source
     q = dqn_cbp.QNetwork((16, 16, 3), 3, 8, 16, 2)
     modules = [*q.encoder.conv, *q.encoder.fc, *q.head]
     cbp = dqn_cbp.ContinualBackprop([(modules, opt)], 1e-4, 1000, 0.99)

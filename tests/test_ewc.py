@@ -112,10 +112,10 @@ def setup(kind, module):
     """Tiny networks of one family, seeded: (the EWC params, update(opt, data, y, *extra): the script's update
     with extra = (ewc, step) for an EWC script, the hand TD loss, what EWC must leave alone, a batch maker)."""
     if kind == "td3":
-        actor, qf1, qf2, *_ = td3_nets(module)
-        return ([*qf1.parameters(), *qf2.parameters()],
-                lambda opt, data, y, *extra: module.update_critics(data, y, qf1, qf2, opt, *extra),
-                lambda data, y: sum(0.5 * F.mse_loss(q(data["obs"], data["actions"]), y) for q in (qf1, qf2)),
+        actor, qf, _ = td3_nets(module)
+        return (list(qf.parameters()),
+                lambda opt, data, y, *extra: module.update_critics(data, y, qf, opt, *extra),
+                lambda data, y: sum(F.mse_loss(q, y) for q in qf(data["obs"], data["actions"])),  # mse(Q1) + mse(Q2)
                 list(actor.parameters()), lambda seed: batch(seed=seed))
     if kind == "sf":
         actor, net, w, *_ = sf_nets(module)
@@ -208,9 +208,9 @@ def test_before_the_first_fisher_update_the_update_is_the_base_update_bit_for_bi
 
 
 def test_each_script_builds_its_ewc_on_the_named_networks_only(modules):
-    """Both critics (TD3), the SF side (SF; not the actor, not w), the whole Q network (DQN), the whole SF
+    """The critic, trunk and both heads (TD3), the SF side (SF; not the actor, not w), the whole Q network (DQN), the whole SF
     network (four-rooms SF; not w): the one line that builds the EWC object."""
-    expected = {"td3_ewc": "EWC([*qf1.parameters(), *qf2.parameters()], ",
+    expected = {"td3_ewc": "EWC([*qf.parameters()], ",
                 "sf_ewc": "EWC(list(sf.parameters()), ",
                 "dqn_ewc": "EWC(list(q_network.parameters()), ",
                 "dqn_sf_ewc": "EWC(list(sf_network.parameters()), "}

@@ -95,33 +95,31 @@ def test_the_injection_code_is_the_same_in_both_scripts(td3, dqn):
 # TD3 + P-last, by hand
 # ---------------------------------------------------------------------------------------------------------------
 def td3_setup(module, lr=1e-2):
-    actor, qf1, qf2, target_actor, qf1_target, qf2_target = td3_nets(module)
-    for p in (*qf1_target.parameters(), *qf2_target.parameters(), *target_actor.parameters()):
-        p.data.add_(0.05 * torch.randn_like(p))  # targets that lag the online nets, as in a run
-    q_optimizer = torch.optim.Adam([*qf1.parameters(), *qf2.parameters()], lr=lr)
+    actor, qf, qf_target = td3_nets(module)
+    for p in qf_target.parameters():
+        p.data.add_(0.05 * torch.randn_like(p))  # a target that lags the online critic, as in a run
+    q_optimizer = torch.optim.Adam(qf.parameters(), lr=lr)
     actor_optimizer = torch.optim.Adam(actor.parameters(), lr=lr)
-    nets = dict(actor=actor, qf1=qf1, qf2=qf2, target_actor=target_actor, qf1_target=qf1_target, qf2_target=qf2_target)
-    networks = [(qf1, qf1_target, q_optimizer), (qf2, qf2_target, q_optimizer), (actor, target_actor, actor_optimizer)]
+    nets = dict(actor=actor, qf=qf, qf_target=qf_target)
+    networks = [(head, target, q_optimizer) for head, target in zip(qf.heads, qf_target.heads)]  # as the script
+    networks += [(actor.policy, copy.deepcopy(actor.policy), actor_optimizer)]  # no target actor: a spare copy
     return nets, networks, q_optimizer, actor_optimizer
 
 
 def td3_outputs(module, nets, data):
     with torch.no_grad():
-        torch.manual_seed(7)  # the same smoothing noise
-        y = module.td_target(data, nets["target_actor"], nets["qf1_target"], nets["qf2_target"], 0.2, 0.3)
-        return [nets["qf1"](data["obs"], data["actions"]), nets["qf2"](data["obs"], data["actions"]),
-                nets["actor"](data["obs"]), nets["target_actor"](data["next_obs"]),
-                nets["qf1_target"](data["next_obs"], data["actions"]), nets["qf2_target"](data["next_obs"],
-                                                                                        data["actions"]), y]
+        torch.manual_seed(7)  # the same target-action noise
+        y = module.td_target(data, nets["actor"], nets["qf_target"], 0.2, 0.3)
+        return [*nets["qf"](data["obs"], data["actions"]), nets["actor"](data["obs"]),
+                *nets["qf_target"](data["next_obs"], data["actions"]), y]
 
 
 def td3_update(module, nets, q_optimizer, actor_optimizer, data, tau=0.5):
-    """One critic update, one actor update and the soft target updates, as the main loop does them."""
-    y = module.td_target(data, nets["target_actor"], nets["qf1_target"], nets["qf2_target"], 0.2, 0.3)
-    module.update_critics(data, y, nets["qf1"], nets["qf2"], q_optimizer)
-    module.update_actor(data, nets["actor"], nets["qf1"], actor_optimizer)
-    for name in ("actor", "qf1", "qf2"):
-        module.soft_update(nets[name], nets[f"target_{name}" if name == "actor" else f"{name}_target"], tau)
+    """One critic update, one actor update and the soft target update, as the main loop does them."""
+    y = module.td_target(data, nets["actor"], nets["qf_target"], 0.2, 0.3)
+    module.update_critics(data, y, nets["qf"], q_optimizer)
+    module.update_actor(data, nets["actor"], nets["qf"], 0.2, 0.3, actor_optimizer)
+    module.soft_update(nets["qf"], nets["qf_target"], tau)
 
 
 def test_td3_injection_leaves_q_the_action_and_the_targets_unchanged(td3):
@@ -130,7 +128,7 @@ def test_td3_injection_leaves_q_the_action_and_the_targets_unchanged(td3):
     td3_update(td3, nets, q_optimizer, actor_optimizer, data)  # not at the init: trained heads
     before = td3_outputs(td3, nets, data)
     heads = td3.inject(networks)
-    assert len(heads) == 3 and len(heads_of(*nets.values())) == 6  # actor and both critics, and their targets
+    assert len(heads) == 3 and len(heads_of(*nets.values())) == 5  # the actor, both Q heads and the target's
     assert_same(td3_outputs(td3, nets, data), before)  # bit for bit
     for (net, target, _), head in zip(networks, heads):  # the target's theta1' = theta2' is the online one's
         (target_head,) = heads_of(target)
@@ -141,15 +139,15 @@ def test_td3_injection_leaves_q_the_action_and_the_targets_unchanged(td3):
 def test_td3_inject_actor_off_injects_the_critics_only(td3):
     nets, networks, *_ = td3_setup(td3)
     td3.inject(networks[:2])  # what --no-inject-actor builds
-    assert not heads_of(nets["actor"], nets["target_actor"]) and len(heads_of(*nets.values())) == 4
+    assert not heads_of(nets["actor"]) and len(heads_of(*nets.values())) == 4
 
 
 def test_td3_after_injection_theta_and_theta2_stay_bit_identical_while_theta1_learns(td3):
     nets, networks, q_optimizer, actor_optimizer = td3_setup(td3)
     heads = td3.inject(networks)
-    targets = heads_of(nets["qf1_target"], nets["qf2_target"], nets["target_actor"])
+    targets = heads_of(nets["qf_target"])
     kept, learning = frozen(heads), theta1(heads)
-    trunks = params(*[nets[name].net[0] for name in ("actor", "qf1", "qf2")])
+    trunks = params(nets["actor"].trunk, nets["actor"].policy[0], nets["qf"].trunk, *[h[0] for h in nets["qf"].heads])
     target_theta2 = params(*[head.theta2 for head in targets])
     for seed in range(3):
         td3_update(td3, nets, q_optimizer, actor_optimizer, batch(seed=seed))
@@ -158,8 +156,9 @@ def test_td3_after_injection_theta_and_theta2_stay_bit_identical_while_theta1_le
     after = theta1(heads)
     for i in range(0, len(after), 2):  # every head's theta1' weight learns
         assert not torch.equal(after[i], learning[i])
-    assert all(not torch.equal(a, b) for a, b in zip(params(*[nets[n].net[0] for n in ("actor", "qf1", "qf2")]),
-                                                     trunks))  # and the trunks
+    assert all(not torch.equal(a, b) for a, b in zip(params(nets["actor"].trunk, nets["actor"].policy[0],
+                                                            nets["qf"].trunk, *[h[0] for h in nets["qf"].heads]),
+                                                     trunks))  # and every layer below the heads
     # the target heads follow the usual soft updates: theta1' toward the online theta1', theta toward the frozen theta
     assert_changed(theta1(targets), learning)
 
@@ -169,7 +168,7 @@ def test_the_optimizer_steps_theta1_from_a_fresh_adam_state_and_keeps_the_trunk_
     while the trunk's Adam state (step count, moments) carries on from before the injection."""
     nets, networks, q_optimizer, actor_optimizer = td3_setup(td3, lr=1e-2)
     td3_update(td3, nets, q_optimizer, actor_optimizer, batch(seed=5))
-    trunk = nets["qf1"].net[0].weight
+    trunk = nets["qf"].trunk[0].weight
     trunk_moment = q_optimizer.state[trunk]["exp_avg"].clone()
     groups = len(q_optimizer.param_groups)
     head1, head2, actor_head = td3.inject(networks)
@@ -180,12 +179,12 @@ def test_the_optimizer_steps_theta1_from_a_fresh_adam_state_and_keeps_the_trunk_
     assert q_optimizer.param_groups[-1]["lr"] == 1e-2
 
     data, y = batch(seed=6), torch.randn(6)
-    reference = copy.deepcopy(nets["qf1"])
-    loss = 0.5 * ((reference(data["obs"], data["actions"]) - y) ** 2).mean()
-    (reference_head,) = heads_of(reference)
+    reference = copy.deepcopy(nets["qf"])
+    loss = sum(((q - y) ** 2).mean() for q in reference(data["obs"], data["actions"]))  # mse(Q1) + mse(Q2)
+    reference_head = heads_of(reference)[0]  # Q_1's
     g = torch.autograd.grad(loss, reference_head.theta1.weight)[0]
     start = head1.theta1.weight.detach().clone()
-    td3.update_critics(data, y, nets["qf1"], nets["qf2"], q_optimizer)
+    td3.update_critics(data, y, nets["qf"], q_optimizer)
     torch.testing.assert_close(head1.theta1.weight.detach(), start - 1e-2 * g / (g.abs() + 1e-8))
     assert q_optimizer.state[head1.theta1.weight]["step"] == 1 and q_optimizer.state[trunk]["step"] == 2
     assert not torch.equal(q_optimizer.state[trunk]["exp_avg"], trunk_moment)  # carried on, not restarted
@@ -202,14 +201,14 @@ def test_an_injected_state_loads_into_a_freshly_injected_network(td3):
     torch.manual_seed(123)
     other, other_networks, other_q, other_actor = td3_setup(td3)
     with pytest.raises(RuntimeError, match="theta1"):  # the base structure cannot hold an injected state
-        copy.deepcopy(other["qf1"]).load_state_dict(saved["qf1"])
+        copy.deepcopy(other["qf"]).load_state_dict(saved["qf"])
     td3.inject(other_networks)
     for name, net in other.items():
         net.load_state_dict(saved[name])
     other_q.load_state_dict(saved_optimizers[0])
     other_actor.load_state_dict(saved_optimizers[1])
     for model, optimizers in ((nets, (q_optimizer, actor_optimizer)), (other, (other_q, other_actor))):
-        torch.manual_seed(9)  # the same smoothing noise
+        torch.manual_seed(9)  # the same target-action and actor-sample noise
         td3_update(td3, model, *optimizers, batch(seed=2))
     for name in nets:
         assert_same(params(other[name]), params(nets[name]))
@@ -345,8 +344,8 @@ def test_td3_plast_resumes_from_a_checkpoint_after_the_injection(smoke, tmp_path
     process.communicate()
     checkpoint = torch.load(run / "checkpoint.pt", weights_only=False)
     assert checkpoint["loop"]["global_step"] == 1000 > TD3_INJECTION and checkpoint["loop"]["injected"] is True
-    assert {"net.4.theta.weight", "net.4.theta1.weight", "net.4.theta2.weight"} <= set(checkpoint["qf1_target"])
-    assert "net.4.theta1.weight" in checkpoint["actor"] and len(checkpoint["q_optimizer"]["param_groups"]) == 3
+    assert {f"heads.{i}.2.theta{j}.weight" for i in (0, 1) for j in ("", "1", "2")} <= set(checkpoint["qf_target"])
+    assert "policy.2.theta1.weight" in checkpoint["actor"] and len(checkpoint["q_optimizer"]["param_groups"]) == 3
     proc, _ = run_script("td3_plast", ["--resume", run], tmp_path)
     assert proc.returncode == 0, proc.stderr[-3000:]
     assert "plasticity injection" not in proc.stderr  # built from the checkpoint, not injected again
