@@ -2,13 +2,13 @@
 parameters and stored floats, and the --hidden-dim at which each baseline has at least SF + SC's count.
 
 Each algorithms/td3*.py and sf*.py script is imported (its main loop is under __main__) and its networks are built
-with its own classes (Actor and QNetwork, or Actor and SFNetwork plus w) on the meta device (shapes only, no
+with its own classes (Actor and Critic, or Actor and SFNetwork plus w) on the meta device (shapes only, no
 memory), at the humanoid's observation and action sizes and the paper's hidden width 1024 (docs/capacity.md):
 
-  trainable      the parameters a gradient step changes: actor + both critics (TD3 family), actor + feature-task
+  trainable      the parameters a gradient step changes: actor + critic (TD3 family), actor + feature-task
                  net + both SF heads + w (SF family); P-last counts after its injection (theta1' instead of theta)
   stored floats  the live parameters, plus K - 1 consolidation copies of the consolidated networks (SC: the
-                 critics or the SF side), plus EWC's Fisher F and anchor theta* (two copies of the penalised
+                 critic or the SF side), plus EWC's Fisher F and anchor theta* (two copies of the penalised
                  networks), plus P-last's frozen theta and theta2'. Target networks and Adam's two moments are
                  left out (every script has them, in proportion to its trainable networks).
 
@@ -33,7 +33,7 @@ ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 import envs  # noqa: E402
 
-KNOWN = {"Actor", "QNetwork", "SFNetwork", "InjectedHead"}
+KNOWN = {"Actor", "Critic", "SFNetwork", "InjectedHead"}
 
 
 def load_script(name):
@@ -60,11 +60,11 @@ def count(module, obs_dim, act_dim, hidden):
             extra = feature_dim  # w
         else:
             actor = module.Actor(obs_dim, act_dim, hidden)
-            side = [module.QNetwork(obs_dim, act_dim, hidden), module.QNetwork(obs_dim, act_dim, hidden)]
+            side = [module.Critic(obs_dim, act_dim, hidden)]  # one trunk, two Q heads
             extra = 0
         nets = [actor, *side]
         if hasattr(module, "inject"):  # P-last: count after the injection of the critics' (and actor's) last layers
-            injected = side + ([actor] if getattr(args, "inject_actor", True) else [])
+            injected = [*side[0].heads] + ([actor.policy] if getattr(args, "inject_actor", True) else [])
             module.inject([(net, copy.deepcopy(net), torch.optim.Adam(net.parameters())) for net in injected])
     params = [p for net in nets for p in net.parameters()]
     trainable = numel(p for p in params if p.requires_grad) + extra
