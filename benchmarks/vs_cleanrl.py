@@ -10,9 +10,12 @@ launcher's SyncVectorEnv keeps 0.29's episode ends (a reset in the same step, in
 ["final_info"]), without which the script stops at the first truncation. If td3.py has --compile, ours with
 --compile is measured as a third config (--no-compile-config skips it).
 
-Matched config: hidden 256 (CleanRL's fixed size), batch 256, 1-step returns, an update every env step, the
-actor and targets every 2nd step, CleanRL's step sizes and noises (learning rate 3e-4, tau 0.005, exploration
-noise 0.1, policy noise 0.2, noise clip 0.5), the same learning_starts, buffer = steps, CPU. Two SPS of each run:
+Matched config: hidden 256 (CleanRL's fixed size), batch 256, 1-step returns, an update every env step,
+CleanRL's step sizes (learning rate 3e-4, tau 0.005), the same learning_starts, buffer = steps, CPU. td3.py is
+the paper's TD3 (Yarats et al.'s DDPG with twin Q heads: the actor and the target critic at every update, no
+target actor), CleanRL's is Fujimoto's (the actor and targets every 2nd step, exploration noise 0.1, policy noise
+0.2, clip 0.5): the update rules differ, so the ratio is one of two algorithms' costs, not of one implementation.
+Two SPS of each run:
   learning   env steps per second while learning, the same measure for both: from the TensorBoard timestamps
              of the first and last charts/SPS scalars (both scripts log one every 100 learning steps), so that
              imports, env and network building, the random-action phase and evaluation are all left out
@@ -42,7 +45,8 @@ from script_sps import scalar_points, sps_between
 
 ROOT = Path(__file__).resolve().parent.parent
 CLEANRL_SCRIPT = Path("cleanrl") / "td3_continuous_action.py"
-SHARED = dict(learning_rate=3e-4, tau=0.005, exploration_noise=0.1, policy_noise=0.2, noise_clip=0.5, gamma=0.99)
+SHARED = dict(learning_rate=3e-4, tau=0.005, gamma=0.99)
+CLEANRL_ONLY = dict(policy_frequency=2, exploration_noise=0.1, policy_noise=0.2, noise_clip=0.5)  # Fujimoto's TD3
 
 
 def launch_cleanrl(repo, env_id, drift, seed, argv):
@@ -87,13 +91,15 @@ def launch_cleanrl(repo, env_id, drift, seed, argv):
 def matched(cli):
     """(our flags, CleanRL's flags) of the matched config."""
     shared = ["--seed", "1", "--total-timesteps", str(cli.steps), "--learning-starts", str(cli.learning_starts),
-              "--batch-size", "256", "--buffer-size", str(cli.steps), "--policy-frequency", "2", "--no-cuda"]
+              "--batch-size", "256", "--buffer-size", str(cli.steps), "--no-cuda"]
     for name, value in SHARED.items():
         shared += [f"--{name.replace('_', '-')}", str(value)]
+    cleanrl_only = [flag for name, value in CLEANRL_ONLY.items()
+                    for flag in (f"--{name.replace('_', '-')}", str(value))]
     ours = shared + ["--env-id", cli.env_id, "--drift", cli.drift, "--hidden-dim", "256", "--n-step", "1",
                      "--train-frequency", "1", "--checkpoint-frequency", "0", "--no-progress",
                      "--eval-frequency", str(cli.steps), "--eval-episodes", "1"]
-    return ours, shared + ["--env-id", f"Drifting-{cli.env_id}-v0"]
+    return ours, shared + cleanrl_only + ["--env-id", f"Drifting-{cli.env_id}-v0"]
 
 
 def run(command, cwd, threads):
