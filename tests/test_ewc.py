@@ -105,7 +105,7 @@ def test_state_dict_round_trip(modules):
     torch.testing.assert_close(other.anchor, torch.tensor([1.0, -1.0]))
 
 
-@pytest.mark.parametrize("name", ["td3_ewc", "sf_ewc"])
+@pytest.mark.parametrize("name", ["sf_ewc"])  # td3_ewc's TD loss is that loss: F squares its own gradient
 def test_the_bodies_fisher_squares_the_gradient_of_the_authors_critic_loss(name, modules):
     """Q_1 = a x, Q_2 = b x, x = (1, 2), y = 0, a = 1, b = 0.5: d/da mse(Q_1, y) = mean(2 a x^2) = mean(2, 8) = 5,
     d/db mse(Q_2, y) = mean(1, 4) = 2.5, so F = (25, 6.25) (the 0.5 (.)^2 loss would give a quarter of it)."""
@@ -125,12 +125,11 @@ def setup(kind, module):
     with extra = (ewc, step) for an EWC script, the hand TD loss, what EWC must leave alone, a batch maker, the hand
     loss whose gradient the Fisher squares: the authors' mse(Q_1) + mse(Q_2) (bodies), their 0.5 mse (four rooms))."""
     if kind == "td3":
-        actor, qf1, qf2, *_ = td3_nets(module)
-        return ([*qf1.parameters(), *qf2.parameters()],
-                lambda opt, data, y, *extra: module.update_critics(data, y, qf1, qf2, opt, *extra),
-                lambda data, y: sum(0.5 * F.mse_loss(q(data["obs"], data["actions"]), y) for q in (qf1, qf2)),
-                list(actor.parameters()), lambda seed: batch(seed=seed),
-                lambda data, y: sum(F.mse_loss(q(data["obs"], data["actions"]), y) for q in (qf1, qf2)))
+        actor, qf, _ = td3_nets(module)
+        critic_loss = lambda data, y: sum(F.mse_loss(q, y) for q in qf(data["obs"], data["actions"]))  # noqa: E731
+        return (list(qf.parameters()),
+                lambda opt, data, y, *extra: module.update_critics(data, y, qf, opt, *extra),
+                critic_loss, list(actor.parameters()), lambda seed: batch(seed=seed), critic_loss)  # mse(Q1) + mse(Q2)
     if kind == "sf":
         actor, net, w, *_ = sf_nets(module)
         return (list(net.parameters()), lambda opt, data, y, *extra: module.update_sf(data, y, net, w, opt, *extra),
@@ -224,9 +223,9 @@ def test_before_the_first_fisher_update_the_update_is_the_base_update_bit_for_bi
 
 
 def test_each_script_builds_its_ewc_on_the_named_networks_only(modules):
-    """Both critics (TD3), the SF side (SF; not the actor, not w), the whole Q network (DQN), the whole SF
+    """The critic, trunk and both heads (TD3), the SF side (SF; not the actor, not w), the whole Q network (DQN), the whole SF
     network (four-rooms SF; not w): the one line that builds the EWC object."""
-    expected = {"td3_ewc": "EWC([*qf1.parameters(), *qf2.parameters()], ",
+    expected = {"td3_ewc": "EWC([*qf.parameters()], ",
                 "sf_ewc": "EWC(list(sf.parameters()), ",
                 "dqn_ewc": "EWC(list(q_network.parameters()), ",
                 "dqn_sf_ewc": "EWC(list(sf_network.parameters()), "}
