@@ -1,0 +1,238 @@
+"""Every script's checkpoint, round-tripped in-process (seconds, not the minutes of the SIGKILL tests).
+
+Run A runs the script as `python algorithms/X.py ...` would (runpy with run_name "__main__" and a patched
+sys.argv) to its first checkpoint and stops at the first line of the next pass through its main loop. Run B
+resumes from that checkpoint and stops at the first line of its first pass. At both stops the script's whole
+namespace is fingerprinted: every object in `stateful` (networks, optimizers, replay memory, chain, Fisher, ...),
+every other object with a state_dict, the envs (their state and every RNG they own), the evaluation RNG, the
+global RNGs (python, numpy, torch), the loop counters, the evaluation history and whatever else the loop keeps.
+Resumed == uninterrupted means the two fingerprints are equal, name by name; an entry the checkpoint forgets (or
+the resume does not restore) shows up as the first differing name.
+"""
+import ast
+import copy
+import dataclasses
+import random
+import runpy
+import sys
+import types
+
+import gymnasium as gym
+import numpy as np
+import pytest
+import torch
+from util import ROOT
+
+import envs
+
+FOURROOMS = ("dqn", "dqn_sc", "dqn_sf", "dqn_sf_sc", "dqn_ewc", "dqn_sf_ewc", "dqn_cbp", "dqn_plast",
+             "dqn_sf_sc_xattn")
+CONTINUOUS = ("td3", "td3_sc", "td3_ewc", "td3_cbp", "td3_plast", "sf", "sf_sc", "sf_ewc", "sf_sc_xattn")
+SCRIPTS = (*FOURROOMS, *CONTINUOUS, "ppo")
+
+# 50-step episodes, so that a checkpoint (at the first episode end after step 100) comes soon, after an evaluation
+FOURROOMS_ARGS = ["--total-timesteps", "400", "--steps-per-task", "200", "--learning-starts", "30",
+                  "--train-frequency", "2", "--batch-size", "8", "--buffer-size", "1000", "--eval-frequency", "50",
+                  "--eval-steps", "60", "--obs-size", "16", "--max-episode-steps", "50", "--checkpoint-frequency",
+                  "100"]
+# the first checkpoint at the first episode end (step 1000), after the evaluation at that step
+CONTINUOUS_ARGS = ["--env-id", "cheetah", "--total-timesteps", "3000", "--learning-starts", "700", "--batch-size",
+                   "16", "--hidden-dim", "16", "--buffer-size", "3000", "--eval-frequency", "1000",
+                   "--eval-episodes", "1", "--drift-period", "4000", "--episodes-per-change", "1",
+                   "--checkpoint-frequency", "1", "--seed", "3"]
+# the first checkpoint after iteration 3 (768 samples), after the evaluation at 512, mid-episode
+PPO_ARGS = ["--env-id", "cheetah", "--num-envs", "2", "--num-steps", "128", "--num-minibatches", "2",
+            "--update-epochs", "1", "--hidden-dim", "8", "--total-timesteps", "2048", "--eval-frequency", "512",
+            "--eval-episodes", "1", "--drift-period", "3000", "--episodes-per-change", "1",
+            "--checkpoint-frequency", "600", "--seed", "3"]
+
+# names whose values legitimately differ between a resumed run and the uninterrupted one: wall-clock timings,
+# the loaded checkpoint and where the loop started, the TensorBoard writer and the progress line
+NOT_STATE = {"checkpoint", "start_step", "start_iteration", "start_time", "elapsed", "rng", "eval_time", "eval_start",
+             "compile_time", "not_training", "sps", "tic", "writer", "progress", "wall_time", "compiling", "estimate"}
+# PPO's rollout storage, overwritten before it is read in each iteration, and names set at the top of each
+# iteration (lr) or left over from the resume's replay of the running episodes (action, _): not state
+ROLLOUT = {"obs", "actions", "logprobs", "rewards", "terminated", "truncated", "values", "final_values", "lr",
+           "action", "_"}
+
+
+DRIFT_AHEAD = (10_000, 10_001, 10_077, 12_500)  # steps at which a drift process's path ahead is compared
+
+
+def script_args(name):
+    return FOURROOMS_ARGS if name in FOURROOMS else PPO_ARGS if name == "ppo" else CONTINUOUS_ARGS
+
+
+def main_loop_first_line(path):
+    """Line number of the first statement in the body of the main loop (the `for` that starts from the
+    checkpoint: `range(start_step + 1, ...)` or `range(start_iteration + 1, ...)`)."""
+    tree = ast.parse(path.read_text())
+    loops = [node for node in ast.walk(tree) if isinstance(node, ast.For)
+             and "start_" in ast.unparse(node.iter) and ast.unparse(node.iter).startswith("range(")]
+    assert len(loops) == 1, [ast.unparse(loop.iter) for loop in loops]
+    return loops[0].body[0].lineno
+
+
+class Stop(Exception):
+    """Raised from the line tracer once the namespace is fingerprinted."""
+
+
+def rng_state(generator):
+    return generator.bit_generator.state
+
+
+def fingerprint(obj, depth=0):
+    """A comparable copy of `obj`'s state: tensors and arrays copied, RNGs as their states, objects with a
+    state_dict as it, gymnasium envs as their state, RNGs and observation; the project's own objects as their
+    attributes. Anything else (callables, modules, the writer...) as its type name only."""
+    if depth > 12:
+        return "<deep>"
+    if isinstance(obj, torch.Tensor):
+        return ("tensor", obj.detach().clone())
+    if isinstance(obj, np.ndarray):
+        return ("array", obj.copy())
+    if isinstance(obj, (bool, int, float, str, bytes, type(None), np.generic)):
+        return obj
+    if isinstance(obj, np.random.Generator):
+        return ("generator", rng_state(obj))
+    if isinstance(obj, np.random.RandomState):
+        return ("randomstate", obj.get_state(legacy=False))
+    if isinstance(obj, envs.Drift):  # its path ahead (its fields cache where it was last queried)
+        ahead = copy.deepcopy(obj)
+        assert obj.t <= DRIFT_AHEAD[0], "a run too long for the drift fingerprint"
+        return ("drift", type(obj).__name__, [ahead.value(t) for t in DRIFT_AHEAD])
+    if isinstance(obj, gym.Env):
+        base = obj.unwrapped
+        state = {"np_random": rng_state(base.np_random), "action_space": rng_state(base.action_space.np_random)}
+        if hasattr(base, "state_dict"):
+            state["state_dict"] = fingerprint(base.state_dict(), depth + 1)
+        if hasattr(base, "physics"):  # a dm_control body mid-episode: the simulator state too
+            state["physics"] = base.physics.get_state().copy()
+        for name in ("slip_rng", "drift"):
+            if hasattr(base, name):
+                state[name] = fingerprint(getattr(base, name), depth + 1)
+        return ("env", state)
+    if isinstance(obj, (list, tuple)):
+        return (type(obj).__name__, [fingerprint(x, depth + 1) for x in obj])
+    if isinstance(obj, dict):
+        return ("dict", {k: fingerprint(v, depth + 1) for k, v in obj.items()})
+    if isinstance(obj, (types.FunctionType, types.MethodType, types.ModuleType, type, types.BuiltinFunctionType)):
+        return ("callable", getattr(obj, "__name__", ""))
+    if dataclasses.is_dataclass(obj):
+        return ("dataclass", {k: fingerprint(v, depth + 1) for k, v in dataclasses.asdict(obj).items()
+                              if k != "resume"})
+    if callable(getattr(obj, "state_dict", None)):
+        return ("state_dict", fingerprint(obj.state_dict(), depth + 1))
+    module = type(obj).__module__
+    if module in ("__main__", "envs", "consolidation") or module.startswith("script_"):
+        return (type(obj).__name__, {k: fingerprint(v, depth + 1) for k, v in vars(obj).items()})
+    return ("object", type(obj).__name__)
+
+
+def snapshot(namespace):
+    names = {k: v for k, v in namespace.items() if not k.startswith("__") and k not in NOT_STATE}
+    state = {k: fingerprint(v) for k, v in names.items()}
+    state["<global rngs>"] = ("rngs", [random.getstate(), np.random.get_state(legacy=False),
+                                       torch.get_rng_state()])
+    return state
+
+
+def run(name, argv, monkeypatch, stop_after_checkpoint):
+    """Run the script in-process; returns the fingerprint of its namespace at the first line of the main loop's
+    body that runs after its first checkpoint was written (run A) or after its resume (run B)."""
+    path = ROOT / "algorithms" / f"{name}.py"
+    line, captured, real_save, real_load = main_loop_first_line(path), {}, torch.save, torch.load
+
+    def module_frame():
+        frame = sys._getframe()
+        while frame is not None and not (frame.f_code.co_name == "<module>" and frame.f_code.co_filename == str(path)):
+            frame = frame.f_back
+        assert frame is not None, "not called from the script's main block"
+        return frame
+
+    def tracer(frame, event, arg):
+        if event == "line" and frame.f_lineno == line:
+            captured["state"] = snapshot(frame.f_globals)
+            raise Stop
+        return tracer
+
+    def trace_from_here():  # the main block's next lines are traced (a function call's are not)
+        frame = module_frame()
+        frame.f_trace, frame.f_trace_lines = tracer, True
+        sys.settrace(lambda *_: None)
+
+    def save(obj, f, *args, **kwargs):
+        real_save(obj, f, *args, **kwargs)
+        if isinstance(obj, dict) and "loop" in obj and stop_after_checkpoint and not captured:
+            captured["checkpoint"] = True
+            trace_from_here()
+
+    def load(f, *args, **kwargs):
+        out = real_load(f, *args, **kwargs)
+        if str(f).endswith("checkpoint.pt") and not stop_after_checkpoint:
+            trace_from_here()
+        return out
+
+    monkeypatch.setattr(torch, "save", save)
+    monkeypatch.setattr(torch, "load", load)
+    monkeypatch.setattr(sys, "argv", [str(path), *argv])
+    deterministic = torch.are_deterministic_algorithms_enabled()
+    try:
+        runpy.run_path(str(path), run_name="__main__")
+    except Stop:
+        pass
+    finally:
+        sys.settrace(None)
+        torch.use_deterministic_algorithms(deterministic)
+    assert "state" in captured, f"{name} ended without {'a checkpoint' if stop_after_checkpoint else 'resuming'}"
+    return captured["state"]
+
+
+def differences(a, b, where=""):
+    """Paths at which two fingerprints differ (the first few)."""
+    if type(a) is not type(b):
+        return [f"{where}: {type(a).__name__} != {type(b).__name__}"]
+    if isinstance(a, torch.Tensor):
+        same = a.dtype == b.dtype and a.shape == b.shape and torch.equal(a, b)
+        return [] if same else [f"{where}: tensors differ"]
+    if isinstance(a, np.ndarray):
+        same = a.dtype == b.dtype and a.shape == b.shape and np.array_equal(a, b, equal_nan=a.dtype.kind in "fc")
+        return [] if same else [f"{where}: arrays differ"]
+    if isinstance(a, dict):
+        if set(a) != set(b):
+            return [f"{where}: keys {sorted(map(str, set(a) ^ set(b)))}"]
+        return [d for k in a for d in differences(a[k], b[k], f"{where}.{k}")][:10]
+    if isinstance(a, (list, tuple)):
+        if len(a) != len(b):
+            return [f"{where}: lengths {len(a)} != {len(b)}"]
+        return [d for i, (x, y) in enumerate(zip(a, b)) for d in differences(x, y, f"{where}[{i}]")][:10]
+    if isinstance(a, float) and a != a and b != b:
+        return []
+    return [] if a == b else [f"{where}: {a!r} != {b!r}"]
+
+
+def round_trip(name, tmp_path, monkeypatch):
+    """(fingerprint at the uninterrupted run's resume point, fingerprint of the resumed run there)."""
+    runs = tmp_path / "runs"
+    uninterrupted = run(name, [*script_args(name), "--no-progress", "--runs-dir", str(runs)], monkeypatch, True)
+    (run_dir,) = [p for p in runs.iterdir() if p.is_dir()]
+    resumed = run(name, ["--resume", str(run_dir), "--no-progress"], monkeypatch, False)
+    return uninterrupted, resumed
+
+
+@pytest.mark.parametrize("name", SCRIPTS)
+def test_resume_restores_everything_the_loop_keeps(name, tmp_path, monkeypatch, one_thread, capsys):
+    a, b = round_trip(name, tmp_path, monkeypatch)
+    for state in (a, b):  # an evaluation episode always starts with a reset: the simulator's last state is stale
+        state["eval_env"][1].pop("physics", None)
+    if name == "ppo":
+        a, b = ({k: v for k, v in x.items() if k not in ROLLOUT} for x in (a, b))
+    shared = set(a) & set(b)
+    # what was set before the loop is in both; what only A has is from inside its last pass through the loop
+    for must in ("stateful", "<global rngs>", "eval_env"):
+        assert must in shared, must
+    assert {"eval_rng", "history", "n_updates"} <= shared if name in FOURROOMS else {"eval_returns"} <= shared
+    diffs = [d for k in sorted(shared) for d in differences(a[k], b[k], k)]
+    assert not diffs, "resumed != uninterrupted at the checkpoint:\n" + "\n".join(diffs[:20])
+    history = a["history"][1]["eval_steps"] if name in FOURROOMS else a["eval_steps"]
+    assert len(history[1]) >= 1, "no evaluation before the checkpoint: the test would not see its RNG"
