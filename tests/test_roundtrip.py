@@ -9,19 +9,16 @@ global RNGs (python, numpy, torch), the loop counters, the evaluation history an
 Resumed == uninterrupted means the two fingerprints are equal, name by name; an entry the checkpoint forgets (or
 the resume does not restore) shows up as the first differing name.
 """
-import ast
 import copy
 import dataclasses
 import random
-import runpy
-import sys
 import types
 
 import gymnasium as gym
 import numpy as np
 import pytest
 import torch
-from util import ROOT
+from inprocess import Script, Stop, main_loop_first_line
 
 import envs
 
@@ -61,20 +58,6 @@ DRIFT_AHEAD = (10_000, 10_001, 10_077, 12_500)  # steps at which a drift process
 
 def script_args(name):
     return FOURROOMS_ARGS if name in FOURROOMS else PPO_ARGS if name == "ppo" else CONTINUOUS_ARGS
-
-
-def main_loop_first_line(path):
-    """Line number of the first statement in the body of the main loop (the `for` that starts from the
-    checkpoint: `range(start_step + 1, ...)` or `range(start_iteration + 1, ...)`)."""
-    tree = ast.parse(path.read_text())
-    loops = [node for node in ast.walk(tree) if isinstance(node, ast.For)
-             and "start_" in ast.unparse(node.iter) and ast.unparse(node.iter).startswith("range(")]
-    assert len(loops) == 1, [ast.unparse(loop.iter) for loop in loops]
-    return loops[0].body[0].lineno
-
-
-class Stop(Exception):
-    """Raised from the line tracer once the namespace is fingerprinted."""
 
 
 def rng_state(generator):
@@ -140,50 +123,29 @@ def snapshot(namespace):
 def run(name, argv, monkeypatch, stop_after_checkpoint):
     """Run the script in-process; returns the fingerprint of its namespace at the first line of the main loop's
     body that runs after its first checkpoint was written (run A) or after its resume (run B)."""
-    path = ROOT / "algorithms" / f"{name}.py"
-    line, captured, real_save, real_load = main_loop_first_line(path), {}, torch.save, torch.load
+    script, line, captured, real_save, real_load = Script(name, monkeypatch), main_loop_first_line(name), {}, \
+        torch.save, torch.load
 
-    def module_frame():
-        frame = sys._getframe()
-        while frame is not None and not (frame.f_code.co_name == "<module>" and frame.f_code.co_filename == str(path)):
-            frame = frame.f_back
-        assert frame is not None, "not called from the script's main block"
-        return frame
-
-    def tracer(frame, event, arg):
-        if event == "line" and frame.f_lineno == line:
-            captured["state"] = snapshot(frame.f_globals)
+    def watcher(namespace, lineno):
+        if lineno == line:
+            captured["state"] = snapshot(namespace)
             raise Stop
-        return tracer
-
-    def trace_from_here():  # the main block's next lines are traced (a function call's are not)
-        frame = module_frame()
-        frame.f_trace, frame.f_trace_lines = tracer, True
-        sys.settrace(lambda *_: None)
 
     def save(obj, f, *args, **kwargs):
         real_save(obj, f, *args, **kwargs)
         if isinstance(obj, dict) and "loop" in obj and stop_after_checkpoint and not captured:
             captured["checkpoint"] = True
-            trace_from_here()
+            script.watch(watcher)
 
     def load(f, *args, **kwargs):
         out = real_load(f, *args, **kwargs)
         if str(f).endswith("checkpoint.pt") and not stop_after_checkpoint:
-            trace_from_here()
+            script.watch(watcher)
         return out
 
     monkeypatch.setattr(torch, "save", save)
     monkeypatch.setattr(torch, "load", load)
-    monkeypatch.setattr(sys, "argv", [str(path), *argv])
-    deterministic = torch.are_deterministic_algorithms_enabled()
-    try:
-        runpy.run_path(str(path), run_name="__main__")
-    except Stop:
-        pass
-    finally:
-        sys.settrace(None)
-        torch.use_deterministic_algorithms(deterministic)
+    script.run(argv)
     assert "state" in captured, f"{name} ended without {'a checkpoint' if stop_after_checkpoint else 'resuming'}"
     return captured["state"]
 
