@@ -45,7 +45,7 @@ def chain_memory(module, episodes=300):
         rb.add(1, 0.0, s1, False, False)
         right = rng.integers(2) == 1
         rb.add(int(right), 1.0 if right else 0.0, goal if right else dead, True, False)
-    return rb, torch.as_tensor(np.stack([s0, s1]))
+    return rb, torch.as_tensor(np.stack([s0, s1])), torch.as_tensor(np.stack([goal, dead]))
 
 
 def train_chain(module, q_values, update, rb, updates=300):
@@ -58,7 +58,7 @@ def train_chain(module, q_values, update, rb, updates=300):
 
 def test_dqn_learns_q_star_of_the_chain():
     dqn = load_script("dqn")
-    rb, states = chain_memory(dqn)
+    rb, states, _ = chain_memory(dqn)
     q = dqn.QNetwork(OBS, 2, 16, 32, 1)
     target = copy.deepcopy(q)
     optimizer = torch.optim.Adam(q.parameters(), lr=3e-3)
@@ -81,9 +81,9 @@ def test_dqn_learns_q_star_of_the_chain():
 
 def test_dqn_sf_learns_q_star_of_the_chain_through_psi_and_w():
     dqn_sf = load_script("dqn_sf")
-    rb, states = chain_memory(dqn_sf)
-    net = dqn_sf.SFNetwork(OBS, 2, 8, 32)
-    w = nn.Parameter(F.normalize(torch.rand(8), dim=0))
+    rb, states, ends = chain_memory(dqn_sf)
+    net = dqn_sf.SFNetwork(OBS, 2, 16, 32)
+    w = nn.Parameter(F.normalize(torch.rand(16), dim=0))
     target = copy.deepcopy(net)
     optimizer, w_optimizer = torch.optim.Adam(net.parameters(), lr=3e-3), torch.optim.Adam([w], lr=2e-2)
 
@@ -99,9 +99,13 @@ def test_dqn_sf_learns_q_star_of_the_chain_through_psi_and_w():
 
     start = q_values()
     assert np.abs(start - Q_STAR).max() > 0.4
-    learned = train_chain(dqn_sf, q_values, update, rb, updates=400)
+    sample = rb.sample(500)
+    rewards, next_obs = torch.as_tensor(sample.rewards), torch.as_tensor(sample.next_observations)
+    learned = train_chain(dqn_sf, q_values, update, rb, updates=600)
     np.testing.assert_allclose(learned, Q_STAR, atol=0.12)
     assert (learned.argmax(1) == 1).all()
+    with torch.no_grad():  # L_w went down: the reward model phi_bar(s')^T w (predicting the mean reward: 0.07)
+        assert 0.5 * ((rewards - net.features(next_obs) @ w) ** 2).mean().item() < 0.1
 
 
 # ---------------------------------------------------------------------------------------------------------------
@@ -182,6 +186,14 @@ def test_sf_heads_w_and_actor_solve_the_two_step_task():
     with torch.no_grad():
         start_policy, start_q = policy(SECOND), torch.stack([q1(SECOND[4:5], a[None]) for a in GRID])[:, 0]
     g = torch.Generator().manual_seed(0)
+    test_batch = two_step_batch(500, torch.Generator().manual_seed(1))
+
+    def reward_loss():
+        with torch.no_grad():
+            s = test_batch["next_obs_1"]
+            phi = F.normalize(sf.features(s, F.normalize(w, dim=0), policy(s)), dim=1)
+            return 0.5 * ((test_batch["rewards"] - phi @ w) ** 2).mean().item()
+
     for i in range(800):
         data = two_step_batch(64, g)
         y = sf_.td_target(data, target_actor, sf, target_heads, w.detach(), 0.2, 0.3)
@@ -192,6 +204,7 @@ def test_sf_heads_w_and_actor_solve_the_two_step_task():
             sf_.soft_update(actor, target_actor, 0.05)
             sf_.soft_update(sf.heads, target_heads, 0.05)
     check_continuous(policy, q1, start_policy, start_q)
+    assert reward_loss() < 0.1  # L_w went down: the reward model phi_bar(s', pi(s'))^T w
 
 
 # ---------------------------------------------------------------------------------------------------------------
