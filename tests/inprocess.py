@@ -3,6 +3,7 @@
 subprocess's start-up, and the live objects of the run can be inspected where the tests need them."""
 import ast
 import runpy
+import signal
 import sys
 
 import torch
@@ -60,7 +61,7 @@ class Script:
     def run(self, argv):
         """Run to the end (returns the namespace), to a Stop (returns None) or to SystemExit (re-raised)."""
         self.monkeypatch.setattr(sys, "argv", [str(self.path), *map(str, argv)])
-        deterministic = torch.are_deterministic_algorithms_enabled()
+        deterministic, sigint = torch.are_deterministic_algorithms_enabled(), signal.getsignal(signal.SIGINT)
         try:
             return runpy.run_path(str(self.path), run_name="__main__")
         except Stop:
@@ -69,3 +70,4 @@ class Script:
             sys.settrace(None)
             self.watcher = None
             torch.use_deterministic_algorithms(deterministic)
+            signal.signal(signal.SIGINT, sigint)  # the script's Ctrl-C handler would outlive it
