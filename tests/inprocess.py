@@ -36,7 +36,8 @@ class Script:
     fn(namespace, lineno) before each line of the main block runs; fn may raise Stop."""
 
     def __init__(self, name, monkeypatch):
-        self.name, self.path, self.monkeypatch, self.watcher = name, ROOT / "algorithms" / f"{name}.py", monkeypatch, None
+        self.name, self.path, self.monkeypatch = name, ROOT / "algorithms" / f"{name}.py", monkeypatch
+        self.watcher = None
 
     def _local(self, frame, event, arg):
         if event == "line" and self.watcher is not None:
