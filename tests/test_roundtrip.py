@@ -27,11 +27,11 @@ FOURROOMS = ("dqn", "dqn_sc", "dqn_sf", "dqn_sf_sc", "dqn_ewc", "dqn_sf_ewc", "d
 CONTINUOUS = ("td3", "td3_sc", "td3_ewc", "td3_cbp", "td3_plast", "sf", "sf_sc", "sf_ewc", "sf_sc_xattn")
 SCRIPTS = (*FOURROOMS, *CONTINUOUS, "ppo")
 
-# 50-step episodes, so that a checkpoint (at the first episode end after step 100) comes soon, after an evaluation
-FOURROOMS_ARGS = ["--total-timesteps", "400", "--steps-per-task", "200", "--learning-starts", "30",
-                  "--train-frequency", "2", "--batch-size", "8", "--buffer-size", "1000", "--eval-frequency", "50",
-                  "--eval-steps", "60", "--obs-size", "16", "--max-episode-steps", "50", "--checkpoint-frequency",
-                  "100"]
+# 25-step episodes, so that a checkpoint (at the first episode end after step 50) comes soon, after evaluations
+FOURROOMS_ARGS = ["--total-timesteps", "200", "--steps-per-task", "100", "--learning-starts", "20",
+                  "--train-frequency", "2", "--batch-size", "8", "--buffer-size", "1000", "--eval-frequency", "25",
+                  "--eval-steps", "30", "--obs-size", "16", "--max-episode-steps", "25", "--checkpoint-frequency",
+                  "50"]
 # the first checkpoint at the first episode end (step 1000), after the evaluation at that step
 CONTINUOUS_ARGS = ["--env-id", "cheetah", "--total-timesteps", "3000", "--learning-starts", "700", "--batch-size",
                    "16", "--hidden-dim", "16", "--buffer-size", "3000", "--eval-frequency", "1000",
