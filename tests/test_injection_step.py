@@ -25,8 +25,8 @@ def outputs(name, ns):
             x = torch.as_tensor(ns["rb"].frames[:16])
             return [net(x).clone() for net in (ns["q_network"], ns["target_network"])]
         x, a = torch.as_tensor(ns["rb"].obs[:16]), torch.as_tensor(ns["rb"].actions[:16])
-        critics = [ns[k](x, a).clone() for k in ("qf1", "qf2", "qf1_target", "qf2_target")]
-        return critics + [ns[k](x).clone() for k in ("actor", "target_actor")]
+        critics = [q.clone() for k in ("qf", "qf_target") for q in ns[k](x, a)]  # both heads of each critic
+        return critics + [ns["actor"](x).clone()]
 
 
 def loop_inject_line(name):

@@ -147,28 +147,26 @@ def check_continuous(policy, q1, start_policy, start_q):
         assert (actions - 0.5).abs().max() < 0.15, actions.T  # the best action in every second state
         second_q = torch.stack([q1(SECOND[4:5], a[None]) for a in GRID])[:, 0]
         torch.testing.assert_close(second_q, target, atol=0.12, rtol=0)
-        first_q = q1(FIRST, GRID)  # gamma max_a Q(second, a); TD3's smoothing noise takes a little off
+        first_q = q1(FIRST, GRID)  # gamma max_a Q(second, a); the target action's noise takes a little off
         assert ((first_q > GAMMA - 0.12) & (first_q < GAMMA + 0.05)).all(), first_q.T
 
 
 def test_td3_critics_and_actor_solve_the_two_step_task():
     td3 = load_script("td3")
-    actor, qf1, qf2 = start_far(td3.Actor(3, 1, 32)), td3.QNetwork(3, 1, 32), td3.QNetwork(3, 1, 32)
-    target_actor, qf1_target, qf2_target = copy.deepcopy(actor), copy.deepcopy(qf1), copy.deepcopy(qf2)
-    q_optimizer = torch.optim.Adam([*qf1.parameters(), *qf2.parameters()], lr=2e-3)
+    actor, qf = start_far(td3.Actor(3, 1, 32)), td3.Critic(3, 1, 32)
+    qf_target = copy.deepcopy(qf)  # no target actor: the target action is a sample of the live actor
+    q_optimizer = torch.optim.Adam(qf.parameters(), lr=2e-3)
     actor_optimizer = torch.optim.Adam(actor.parameters(), lr=2e-3)
-    q1 = lambda s, a: qf1(s, a).view(-1)  # noqa: E731
+    q1 = lambda s, a: qf(s, a)[0].view(-1)  # noqa: E731
     with torch.no_grad():
         start_policy, start_q = actor(SECOND), torch.stack([q1(SECOND[4:5], a[None]) for a in GRID])[:, 0]
     g = torch.Generator().manual_seed(0)
     for i in range(800):
         data = two_step_batch(64, g)
-        y = td3.td_target(data, target_actor, qf1_target, qf2_target, 0.2, 0.3)
-        td3.update_critics(data, y, qf1, qf2, q_optimizer)
-        if i % 2 == 0:  # TD3's delayed actor and target updates
-            td3.update_actor(data, actor, qf1, actor_optimizer)
-            for net, target in ((actor, target_actor), (qf1, qf1_target), (qf2, qf2_target)):
-                td3.soft_update(net, target, 0.05)
+        y = td3.td_target(data, actor, qf_target, 0.2, 0.3)
+        td3.update_critics(data, y, qf, q_optimizer)
+        td3.update_actor(data, actor, qf, 0.2, 0.3, actor_optimizer)  # the actor and the target at every update
+        td3.soft_update(qf, qf_target, 0.05)
     check_continuous(actor, q1, start_policy, start_q)
 
 
@@ -178,7 +176,7 @@ def test_sf_heads_w_and_actor_solve_the_two_step_task():
     sf = sf_.SFNetwork(3, 1, feature_dim, 32)
     actor = start_far(sf_.Actor(3 + feature_dim, 1, 32))
     w = nn.Parameter(F.normalize(torch.rand(feature_dim), dim=0))
-    target_actor, target_heads = copy.deepcopy(actor), copy.deepcopy(sf.heads)
+    target_heads = copy.deepcopy(sf.heads)  # no target actor, no target feature net
     q_optimizer = torch.optim.Adam(sf.parameters(), lr=2e-3)
     actor_optimizer, w_optimizer = torch.optim.Adam(actor.parameters(), lr=2e-3), torch.optim.Adam([w], lr=1e-2)
     policy = lambda s: actor(sf_.actor_input(s, w))  # noqa: E731
@@ -196,13 +194,11 @@ def test_sf_heads_w_and_actor_solve_the_two_step_task():
 
     for i in range(800):
         data = two_step_batch(64, g)
-        y = sf_.td_target(data, target_actor, sf, target_heads, w.detach(), 0.2, 0.3)
+        y = sf_.td_target(data, actor, sf, target_heads, w.detach(), 0.2, 0.3)
         sf_.update_sf(data, y, sf, w, q_optimizer)
         sf_.update_w(data, sf, actor, w, w_optimizer)
-        if i % 2 == 0:
-            sf_.update_actor(data, actor, sf, w, actor_optimizer)
-            sf_.soft_update(actor, target_actor, 0.05)
-            sf_.soft_update(sf.heads, target_heads, 0.05)
+        sf_.update_actor(data, actor, sf, w, 0.2, 0.3, actor_optimizer)
+        sf_.soft_update(sf.heads, target_heads, 0.05)
     check_continuous(policy, q1, start_policy, start_q)
     assert reward_loss() < 0.1  # L_w went down: the reward model phi_bar(s', pi(s'))^T w
 
