@@ -124,8 +124,8 @@ class Args:
     # Plasticity injection (paper Appendix "Plasticity Injection Model"; docs/plasticity_injection.md)
     injection_fraction: float = 0.5
     """the last layers are injected at the end of env step int(injection_fraction * total_timesteps) (paper: 0.5)"""
-    inject_actor: bool = True
-    """if toggled, the actor's last layer is injected as well as the critics' (the authors' code: the critics only)"""
+    inject_actor: bool = False
+    """if toggled, the actor's last layer is injected as well as the critics' (default: the critics only, the authors')"""
 
 
 def paper_budget(env_id):

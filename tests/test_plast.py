@@ -138,7 +138,7 @@ def test_td3_injection_leaves_q_the_action_and_the_targets_unchanged(td3):
 
 def test_td3_inject_actor_off_injects_the_critics_only(td3):
     nets, networks, *_ = td3_setup(td3)
-    td3.inject(networks[:2])  # what --no-inject-actor builds
+    td3.inject(networks[:2])  # what the default (no --inject-actor) builds
     assert not heads_of(nets["actor"]) and len(heads_of(*nets.values())) == 4
 
 
@@ -345,7 +345,8 @@ def test_td3_plast_resumes_from_a_checkpoint_after_the_injection(smoke, tmp_path
     checkpoint = torch.load(run / "checkpoint.pt", weights_only=False)
     assert checkpoint["loop"]["global_step"] == 1000 > TD3_INJECTION and checkpoint["loop"]["injected"] is True
     assert {f"heads.{i}.2.theta{j}.weight" for i in (0, 1) for j in ("", "1", "2")} <= set(checkpoint["qf_target"])
-    assert "policy.2.theta1.weight" in checkpoint["actor"] and len(checkpoint["q_optimizer"]["param_groups"]) == 3
+    assert not any("theta" in k for k in checkpoint["actor"])  # the critics only, the authors' default
+    assert len(checkpoint["q_optimizer"]["param_groups"]) == 3
     proc, _ = run_script("td3_plast", ["--resume", run], tmp_path)
     assert proc.returncode == 0, proc.stderr[-3000:]
     assert "plasticity injection" not in proc.stderr  # built from the checkpoint, not injected again
