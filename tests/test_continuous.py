@@ -544,13 +544,21 @@ def test_smoke_run(script, drift, tmp_path_factory):
 
 @pytest.mark.slow
 @pytest.mark.parametrize("script", ["td3", "td3_sc"])  # the family's base and its SC sibling (the fused chain step)
-def test_compile_gives_the_plain_numbers(script, tmp_path_factory):
-    """--compile: the same update functions under torch.compile, its compile time reported and left out of SPS."""
-    plain = tiny_run(script, "periodic", tmp_path_factory, ["--save-model"])[2]  # the smoke run's
-    _, _, s = tiny_run(script, "periodic", tmp_path_factory, ["--compile"])
+def test_compile_gives_the_plain_numbers(script, tmp_path):
+    """--compile: the same update functions under torch.compile, its compile time reported and left out of SPS.
+    A short run (150 updates), as in tests/test_compile_sf.py: over the smoke run's 750 updates the few-ulp
+    differences of the compiled kernels (LayerNorm's among them) reach the env's trajectory (1e-3 apart)."""
+    short = [*TINY, "--total-timesteps", "800", "--drift", "periodic"]  # later flags win in tyro
+    runs = {mode: start_script(script, [*short, *extra], tmp_path / mode)
+            for mode, extra in (("plain", []), ("compiled", ["--compile"]))}
+    for process in runs.values():
+        output = process.communicate(timeout=600)[0]
+        assert process.returncode == 0 and "Traceback" not in output, output[-3000:]
+    plain, s = (summary(run_dirs(tmp_path / mode)[0]) for mode in runs)
     assert s["status"] == "ok" and s["compile_time_s"] > 0 and plain["compile_time_s"] == 0
+    assert s["losses"].keys() == plain["losses"].keys() and len(plain["losses"]) >= 5
     assert s["losses"] == pytest.approx(plain["losses"], rel=1e-4)
-    assert s["n_updates"] == plain["n_updates"] and s["eval_steps"] == plain["eval_steps"]
+    assert s["n_updates"] == plain["n_updates"] == 150 and s["eval_steps"] == plain["eval_steps"]
 
 
 @pytest.mark.slow
