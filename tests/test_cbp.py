@@ -331,7 +331,7 @@ def test_smoke_run(name, smoke):
     status, output, run = smoke[name]
     assert status == 0, output[-3000:]
     assert "Traceback" not in output
-    units = "CBP on 192 units" if name == "td3_cbp" else "CBP on 768 units"  # 2 x 32 a net; 4 x 32 + 128 + 2 x 256
+    units = "CBP on 96 units" if name == "td3_cbp" else "CBP on 768 units"  # 32 a ReLU layer; 4 x 32 + 128 + 2 x 256
     assert output.splitlines()[0].startswith(f"{name}: ") and units in output.splitlines()[0]
     result = summary(run)
     keys = BODIES_SUMMARY_KEYS if name == "td3_cbp" else FOURROOMS_SUMMARY_KEYS
@@ -368,7 +368,7 @@ def test_killed_run_resumes_to_the_same_numbers(smoke, tmp_path):
     assert not (run / "summary.json").exists(), "the run finished before it was killed"
     saved = torch.load(run / "checkpoint.pt", weights_only=False)
     assert saved["loop"]["global_step"] < 1500 and saved["cbp"]["units_replaced"] > 0
-    assert len(saved["cbp"]["utility"]) == 6  # two hidden layers of the actor and of each critic
+    assert len(saved["cbp"]["utility"]) == 3  # the ReLU layer of each Q head and of the actor
     proc, dirs = run_script("td3_cbp", ["--resume", run], tmp_path / "elsewhere")
     assert proc.returncode == 0, proc.stderr[-3000:]
     assert dirs == []

@@ -208,8 +208,8 @@ def test_before_the_first_fisher_update_the_update_is_the_base_update_bit_for_bi
 
 
 def test_each_script_builds_its_ewc_on_the_named_networks_only(modules):
-    """The critic, trunk and both heads (TD3), the SF side (SF; not the actor, not w), the whole Q network (DQN), the whole SF
-    network (four-rooms SF; not w): the one line that builds the EWC object."""
+    """The critic, trunk and both heads (TD3), the SF side (SF; not the actor, not w), the whole Q network (DQN),
+    the whole SF network (four-rooms SF; not w): the one line that builds the EWC object."""
     expected = {"td3_ewc": "EWC([*qf.parameters()], ",
                 "sf_ewc": "EWC(list(sf.parameters()), ",
                 "dqn_ewc": "EWC(list(q_network.parameters()), ",
@@ -301,7 +301,7 @@ def test_same_seed_same_numbers(smoke):
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("name, side", [("td3_ewc", ("qf1", "qf2")), ("dqn_sf_ewc", ("sf_network",))])
+@pytest.mark.parametrize("name, side", [("td3_ewc", ("qf",)), ("dqn_sf_ewc", ("sf_network",))])
 def test_killed_after_a_fisher_update_resumes_to_the_same_numbers(name, side, smoke, tmp_path):
     """One script per family killed (SIGKILL) after a checkpoint that holds a Fisher update, resumed: the same
     numbers and curves as its uninterrupted smoke run; the checkpointed F and anchor cover the named nets only."""
