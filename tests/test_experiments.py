@@ -712,7 +712,8 @@ def test_real_tiny_sweep_of_td3_and_its_figures(tmp_path):
     assert figures["curves_cheetah__periodic__severe.png"]["td3"]["seeds"] == [1, 2]
     assert "| TD3 | 2 |" in (out / "results.md").read_text()
     assert (out / "curves_cheetah__periodic__severe.png").exists()
-    # the saved live parameters (actor and two critics) at hidden 32 on cheetah (17 observations, 6 actions)
-    actor = (17 * 32 + 32) + (32 * 32 + 32) + (32 * 6 + 6)
-    critic = (23 * 32 + 32) + (32 * 32 + 32) + (32 + 1)
-    assert figures["capacity_cheetah__periodic__severe.png"]["td3"]["params"] == actor + 2 * critic
+    # the saved live parameters (actor and critic) at hidden 32 on cheetah (17 observations, 6 actions): each trunk
+    # Linear -> LayerNorm (2 x 32) -> Tanh; the critic's two heads Linear -> ReLU -> Linear(1)
+    actor = (17 * 32 + 32) + 2 * 32 + (32 * 32 + 32) + (32 * 6 + 6)
+    critic = (23 * 32 + 32) + 2 * 32 + 2 * ((32 * 32 + 32) + (32 + 1))
+    assert figures["capacity_cheetah__periodic__severe.png"]["td3"]["params"] == actor + critic
