@@ -19,9 +19,11 @@ Evaluation under the training conditions: build a second env with `make_env` and
 `match_drift(eval_env, train_env)` before each evaluation. It freezes the eval env at the training env's
 current drift value (and task) without advancing the training env's drift clock or changing its draws.
 
-Checkpoints: `env.unwrapped.state_dict()` between an episode's end and the next reset, and
-`load_state_dict(state)` on an env built with the same arguments, continue with `reset()` exactly as the
-original would have (drift process, clocks, held values and every RNG, the action space's included).
+Checkpoints: `env.unwrapped.state_dict()` and `load_state_dict(state)` on an env built with the same arguments
+continue exactly as the original would have (drift process, clocks, held values and every RNG, the action
+space's included). A body env's state holds the running episode too (MuJoCo state, step count), so it can be
+saved mid-episode and continued with `step()`; the four-rooms env's is valid between an episode's end and the
+next reset only.
 
 Importing this file changes nothing: the headless rendering defaults (MUJOCO_GL=egl, PYGLET_HEADLESS=true) are
 set only right before dm_control or Miniworld is first imported. It imports nothing from the project, so it can
@@ -388,15 +390,24 @@ class DriftingBody(gym.Env):
         return {"drift": self.scale if self.held is None else self.held}
 
     def state_dict(self):
-        """Everything later reset() / step() outcomes depend on, as plain python / numpy objects. Valid between
-        an episode's end and the next reset (or right after construction): the loaded env continues with reset()."""
+        """Everything later reset() / step() outcomes depend on, as plain python / numpy objects, at any point,
+        mid-episode included: the loaded env continues with step() (or reset()) exactly as this one would."""
+        import mujoco
+
+        model, data, spec = self.physics.model.ptr, self.physics.data.ptr, mujoco.mjtState.mjSTATE_INTEGRATION
+        physics = np.empty(mujoco.mj_stateSize(model, spec))  # qpos, qvel, act, time, warmstart, controls, ...
+        mujoco.mj_getState(model, data, physics, spec)
         return {"env": f"{self.domain}-{self.task_name}", "drift": copy.deepcopy(self.drift),
                 "global_step": self.global_step, "episode": self.episode, "scale": self.scale, "held": self.held,
                 "physics_errors": self.physics_errors, "task_random": self.dm_env.task._random.get_state(),
-                "np_random": _rng_state(self.np_random), "action_space": _rng_state(self.action_space.np_random)}
+                "np_random": _rng_state(self.np_random), "action_space": _rng_state(self.action_space.np_random),
+                "physics": physics, "step_count": self.dm_env._step_count,  # the running episode's
+                "reset_next_step": self.dm_env._reset_next_step, "last_obs": getattr(self, "last_obs", None)}
 
     def load_state_dict(self, state):
-        """Restore a `state_dict()` of an env built with the same arguments; call reset() next."""
+        """Restore a `state_dict()` of an env built with the same arguments; continue with step() or reset()."""
+        import mujoco
+
         if state["env"] != f"{self.domain}-{self.task_name}":
             raise ValueError(f"state of {state['env']!r} cannot be loaded into {self.domain}-{self.task_name}")
         self.drift = copy.deepcopy(state["drift"])  # our copy mutates as it is queried
@@ -408,6 +419,11 @@ class DriftingBody(gym.Env):
         self.dm_env.task._random.set_state(state["task_random"])
         self.np_random.bit_generator.state = state["np_random"]
         self.action_space.np_random.bit_generator.state = state["action_space"]
+        model, data = self.physics.model.ptr, self.physics.data.ptr  # after set_scale: mj_setConst uses the data
+        mujoco.mj_setState(model, data, state["physics"], mujoco.mjtState.mjSTATE_INTEGRATION)
+        mujoco.mj_forward(model, data)  # the derived quantities the next step starts from
+        self.dm_env._step_count, self.dm_env._reset_next_step = state["step_count"], state["reset_next_step"]
+        self.last_obs = state["last_obs"]
 
     def close(self):
         self.dm_env.close()
