@@ -515,6 +515,31 @@ def test_body_state_dict_continues_identically():
         envs.make_env("walker-walk").load_state_dict(state)
 
 
+def test_body_state_dict_mid_episode_continues_the_episode_identically():
+    """Ctrl-C checkpoints mid-episode: the loaded env continues the running episode with step(), no reset, to the
+    same observations, rewards and episode end (step 1000), and the next episode after it."""
+    make = lambda seed: envs.make_env("cheetah", drift="periodic", seed=seed, period=3000, episodes_per_change=1)
+    a, b = make(0), make(5)
+    a.reset(seed=1)
+    actions = np.random.default_rng(0).uniform(-1, 1, (1400, 6)).astype(np.float32)
+    for action in actions[:437]:
+        a.step(action)
+    state = through_torch_save(a.state_dict())
+    b.reset(seed=9)
+    b.step(actions[0])  # b has its own episode; loading replaces it
+    b.load_state_dict(state)
+    one, other = [], []
+    for env, record in ((a, one), (b, other)):
+        for action in actions[437:]:
+            obs, reward, terminated, truncated, info = env.step(action)
+            record.append((obs, reward, terminated, truncated, info["drift"]))
+            if terminated or truncated:
+                record.append(env.reset())
+    assert_same(one, other)
+    assert sum(len(x) == 5 and x[3] for x in one) == 1 and len(one) == 1400 - 437 + 1  # the episode ended at 1000
+    np.testing.assert_array_equal(a.physics.get_state(), b.physics.get_state())
+
+
 @pytest.mark.parametrize("when", ["after episodes", "after construction"])
 def test_fourrooms_state_dict_continues_identically(when):
     make = lambda seed: envs.make_env("fourrooms", drift="periodic", seed=seed, period=60, tasks=(1, 2),
