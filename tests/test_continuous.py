@@ -641,16 +641,22 @@ def summary_status(run_dir):
 
 @pytest.mark.slow
 def test_ctrl_c_checkpoints_says_how_to_resume_and_resumes(uninterrupted, tmp_path):
+    """A real SIGINT mid-episode: the run stops at the end of that env step with a checkpoint of it (the running
+    episode included), and the resumed run continues that episode to the uninterrupted run's numbers and curves."""
     process, run_dir = start_and_wait_for_checkpoint("sf", tmp_path / "runs")  # then stop it mid-run
+    time.sleep(0.5)  # past the checkpoint's step (an episode end), into the next episode
     process.send_signal(signal.SIGINT)
     output, _ = process.communicate(timeout=120)
     assert process.returncode == 130, output[-3000:]
     assert "Traceback" not in output
-    assert "stopping at the end of this episode" in output
-    assert f"resume with: python algorithms/sf.py --resume {run_dir}" in output
+    assert "stopping at the end of this step" in output
     s = summary(run_dir)
-    assert s["status"] == "interrupted" and s["global_step"] % 1000 == 0 and s["global_step"] < 4000
-    assert (run_dir / "checkpoint.pt").exists()
+    step = s["global_step"]
+    assert s["status"] == "interrupted" and 1000 < step < 4000 and step % 1000, step  # mid-episode
+    assert f"interrupted at step {step}; the checkpoint holds step {step}; " \
+           f"resume with: python algorithms/sf.py --resume {run_dir}" in output
+    loop = torch.load(run_dir / "checkpoint.pt", weights_only=False)["loop"]
+    assert loop["global_step"] == step and loop["episode_length"] == step % 1000  # 1000-step episodes
     proc, _ = run_script("sf", ["--resume", run_dir], tmp_path / "runs")
     assert proc.returncode == 0, proc.stderr[-3000:]
     assert_same_run(run_dir, uninterrupted["sf"])
