@@ -21,9 +21,8 @@ current drift value (and task) without advancing the training env's drift clock 
 
 Checkpoints: `env.unwrapped.state_dict()` and `load_state_dict(state)` on an env built with the same arguments
 continue exactly as the original would have (drift process, clocks, held values and every RNG, the action
-space's included). A body env's state holds the running episode too (MuJoCo state, step count), so it can be
-saved mid-episode and continued with `step()`; the four-rooms env's is valid between an episode's end and the
-next reset only.
+space's included), mid-episode too: the state holds the running episode (a body's MuJoCo state, the
+four-rooms agent's pose, the episode's step count), and the loaded env continues it with `step()`.
 
 Importing this file changes nothing: the headless rendering defaults (MUJOCO_GL=egl, PYGLET_HEADLESS=true) are
 set only right before dm_control or Miniworld is first imported. It imports nothing from the project, so it can
@@ -579,15 +578,16 @@ def _fourrooms_class():
             return {"drift": self.drift.value(self.global_step), "task": self.scheduled_task()}
 
         def state_dict(self):
-            """Everything later reset() / step() outcomes depend on, as plain python / numpy objects. Valid
-            between an episode's end and the next reset (or right after construction): continue with reset()."""
+            """Everything later reset() / step() outcomes depend on, as plain python / numpy objects, at any
+            point, mid-episode included (the boxes never move: the agent's pose and the step count are the rest)."""
             return {"env": FOURROOMS, "drift": copy.deepcopy(self.drift), "global_step": self.global_step,
                     "task": self.task, "slip_p": self.slip_p, "held": self.held, "held_task": self.held_task,
                     "slip_rng": _rng_state(self.slip_rng), "np_random": _rng_state(self.np_random),
-                    "action_space": _rng_state(self.action_space.np_random)}
+                    "action_space": _rng_state(self.action_space.np_random), "agent_pos": self.agent.pos.copy(),
+                    "agent_dir": self.agent.dir, "step_count": self.step_count}
 
         def load_state_dict(self, state):
-            """Restore a `state_dict()` of an env built with the same arguments; call reset() next."""
+            """Restore a `state_dict()` of an env built with the same arguments; continue with step() or reset()."""
             if state["env"] != FOURROOMS:
                 raise ValueError(f"state of {state['env']!r} cannot be loaded into {FOURROOMS}")
             self.drift = copy.deepcopy(state["drift"])  # our copy mutates as it is queried
@@ -596,6 +596,8 @@ def _fourrooms_class():
             self.slip_rng.bit_generator.state = state["slip_rng"]
             self.np_random.bit_generator.state = state["np_random"]
             self.action_space.np_random.bit_generator.state = state["action_space"]
+            self.agent.pos, self.agent.dir = state["agent_pos"].copy(), state["agent_dir"]
+            self.step_count = state["step_count"]
 
     return SlipperyFourRooms
 

@@ -540,19 +540,35 @@ def test_body_state_dict_mid_episode_continues_the_episode_identically():
     np.testing.assert_array_equal(a.physics.get_state(), b.physics.get_state())
 
 
-@pytest.mark.parametrize("when", ["after episodes", "after construction"])
+@pytest.mark.parametrize("when", ["after episodes", "after construction", "mid-episode"])
 def test_fourrooms_state_dict_continues_identically(when):
     make = lambda seed: envs.make_env("fourrooms", drift="periodic", seed=seed, period=60, tasks=(1, 2),
                                       steps_per_task=50, max_episode_steps=20, obs_size=16)
     a, b = make(0), make(5)
-    if when == "after episodes":
+    if when != "after construction":
         a.reset(seed=1)
         a.action_space.seed(2)
         roll(a, 3)
         b.reset(seed=4)
         b.step(0)
+    if when == "mid-episode":  # Ctrl-C's checkpoint: the running episode continues with step(), no reset
+        a.reset()
+        for action in (2, 2, 0, 2, 2):
+            a.step(action)
     state = through_torch_save(a.state_dict())
     b.load_state_dict(state)
+    rest = []
+    if when == "mid-episode":
+        for env in (a, b):
+            record, done = [], False
+            while not done:
+                action = env.action_space.sample()
+                obs, reward, terminated, truncated, info = env.step(action)
+                done = terminated or truncated
+                record.append((action, obs, reward, done, info["drift"], info["executed_action"]))
+            rest.append(record)
+        assert_same(*rest)
+        assert len(rest[0]) == 20 - 5 or rest[0][-1][3]  # the episode's own length: its step count came along
     one, other = roll(a, 5), roll(b, 5)
     assert_same(one, other)
     assert len({step[4] for step in one if len(step) == 7}) > 10  # the slip probability moves
