@@ -639,14 +639,15 @@ if __name__ == "__main__":
     history = dict(eval_steps=[], eval_returns=[], eval_lengths=[], eval_episodes=[], eval_tasks=[])
     losses, status, error, env, eval_env = {}, "ok", None, None, None
     global_step, n_updates, eval_time, last_return, start_step = 0, 0, 0.0, None, 0
-    start_time, stop_requested = time.time(), False
+    start_time, stop_requested, saved_step = time.time(), False, None  # saved_step: the checkpoint's step
     compiled, compile_time = [], 0.0  # --compile: the compiled functions; seconds compiling before a --resume
 
     def request_stop(signum, frame):
         global stop_requested
         stop_requested = True
         signal.signal(signal.SIGINT, signal.default_int_handler)  # a second Ctrl-C stops at once
-        print("\nstopping at the end of this episode (Ctrl-C again to stop now)", file=sys.stderr, flush=True)
+        print("\nstopping at the end of this step, with a checkpoint of it (Ctrl-C again to stop now)",
+              file=sys.stderr, flush=True)
 
     signal.signal(signal.SIGINT, request_stop)
     try:
@@ -702,7 +703,7 @@ if __name__ == "__main__":
             print(f"warning: paper-scale networks on the CPU: roughly {hms(estimate)} for {args.total_timesteps} "
                   f"steps; for a CPU run try --obs-size 16 --batch-size 8 (see the docstring)", file=sys.stderr)
 
-        if checkpoint:  # everything as it was at the end of the checkpoint's step; the env resets from there
+        if checkpoint:  # everything as it was at the end of the checkpoint's step, the running episode included
             for name, obj in stateful.items():
                 obj.load_state_dict(checkpoint[name])
             w.data.copy_(checkpoint["w"])
@@ -718,14 +719,17 @@ if __name__ == "__main__":
             if rng["cuda"] is not None:
                 torch.cuda.set_rng_state_all(rng["cuda"])
             eval_rng.bit_generator.state = rng["eval"]
-            obs, info = env.reset()  # the frame the memory already holds as this episode's first
+            obs, episode_return, episode_length = (checkpoint["loop"][k] for k in ("obs", "episode_return",
+                                                                                  "episode_length"))
+            saved_step = start_step
         else:
             obs, info = env.reset(seed=args.seed)
             eval_env.reset(seed=args.seed + 100)
             rb.start_episode(obs)
+            episode_return, episode_length = 0.0, 0
         every = args.checkpoint_frequency or math.inf  # a checkpoint at the first episode end after each multiple
         next_checkpoint = (start_step // every + 1) * every
-        episode_return, episode_length, checkpoint_due = 0.0, 0, False
+        checkpoint_due = False
         progress = Progress(args.total_timesteps, args.learning_starts, start_step)
         for global_step in range(start_step + 1, args.total_timesteps + 1):
             sf_network.recall.set_mask(consolidation.mask())  # acting, next update
@@ -749,9 +753,7 @@ if __name__ == "__main__":
                 writer.add_scalar("drift/value", info["drift"], global_step)
                 writer.add_scalar("charts/task", info["task"], global_step)
                 last_return, episode_return, episode_length = episode_return, 0.0, 0
-                checkpoint_due = stop_requested or global_step >= next_checkpoint
-                if checkpoint_due:
-                    env_state = env.unwrapped.state_dict()  # before the reset: a resumed run resets from here
+                checkpoint_due = global_step >= next_checkpoint
                 obs, info = env.reset()
                 rb.start_episode(obs)
             else:
@@ -806,20 +808,20 @@ if __name__ == "__main__":
                                   global_step)
                 eval_time += time.time() - eval_start
 
-            if checkpoint_due:  # the end of a step at which an episode ended: a resumed run continues from here
+            if checkpoint_due or stop_requested:  # a periodic one at an episode's end, Ctrl-C's at any step
                 writer.flush()  # what was logged up to here is kept; a resumed run purges only later steps
                 save_checkpoint(run_dir / "checkpoint.pt", dict(
                     args=dataclasses.asdict(args), run_name=run_name,
                     **{name: obj.state_dict() for name, obj in stateful.items()},
-                    env=env_state, eval_env=eval_env.unwrapped.state_dict(), w=w.detach().clone(),
+                    env=env.unwrapped.state_dict(), eval_env=eval_env.unwrapped.state_dict(), w=w.detach().clone(),
                     rng=dict(python=random.getstate(), numpy=np.random.get_state(), torch=torch.get_rng_state(),
                              cuda=torch.cuda.get_rng_state_all() if device.type == "cuda" else None,
                              eval=eval_rng.bit_generator.state),
                     loop=dict(global_step=global_step, n_updates=n_updates, last_return=last_return, history=history,
+                              obs=obs, episode_return=episode_return, episode_length=episode_length,
                               losses=losses, eval_time=eval_time, elapsed=time.time() - start_time,
                               compile_time=compile_time + sum(fn.seconds for fn in compiled))))
-                next_checkpoint = (global_step // every + 1) * every
-                checkpoint_due = False
+                next_checkpoint, checkpoint_due, saved_step = (global_step // every + 1) * every, False, global_step
                 if stop_requested:
                     status = "interrupted"
                     break
@@ -853,8 +855,8 @@ if __name__ == "__main__":
             if opened is not None:
                 opened.close()
     if status == "interrupted":
-        where = (f"resume with: python {sys.argv[0]} --resume {run_dir}" if (run_dir / "checkpoint.pt").is_file()
-                 else "no checkpoint was written yet")
+        where = (f"the checkpoint holds step {saved_step}; resume with: python {sys.argv[0]} --resume {run_dir}"
+                 if saved_step is not None else "no checkpoint was written yet")
         print(f"interrupted at step {global_step}; {where}", file=sys.stderr)
         sys.exit(130)
     (run_dir / "checkpoint.pt").unlink(missing_ok=True)  # finished: nothing to resume

@@ -628,10 +628,11 @@ def test_ctrl_c_checkpoints_and_exits_130_and_the_run_resumes(reference, tmp_pat
     process.send_signal(signal.SIGINT)
     output, _ = process.communicate(timeout=120)
     assert process.returncode == 130, output[-3000:]
-    assert "Traceback" not in output and "stopping at the end of this episode (Ctrl-C again to stop now)" in output
+    assert "Traceback" not in output
+    assert "stopping at the end of this step, with a checkpoint of it (Ctrl-C again to stop now)" in output
     step = torch.load(run / "checkpoint.pt", weights_only=False)["loop"]["global_step"]
-    assert output.rstrip().splitlines()[-1] == (f"interrupted at step {step}; resume with: python "
-                                                f"algorithms/dqn_sf_sc.py --resume {run}")
+    assert output.rstrip().splitlines()[-1] == (f"interrupted at step {step}; the checkpoint holds step {step}; "
+                                                f"resume with: python algorithms/dqn_sf_sc.py --resume {run}")
     result = summary(run)
     assert result["status"] == "interrupted" and result["global_step"] == step < 600
     assert len(result["steps_to_threshold"]) == (1 if step <= 300 else 2)

@@ -11,7 +11,9 @@ the resume does not restore) shows up as the first differing name.
 """
 import copy
 import dataclasses
+import json
 import random
+import signal
 import types
 
 import gymnasium as gym
@@ -19,6 +21,7 @@ import numpy as np
 import pytest
 import torch
 from inprocess import Script, Stop, main_loop_first_line
+from util import ROOT
 
 import envs
 
@@ -198,3 +201,82 @@ def test_resume_restores_everything_the_loop_keeps(name, tmp_path, monkeypatch, 
     assert not diffs, "resumed != uninterrupted at the checkpoint:\n" + "\n".join(diffs[:20])
     history = a["history"][1]["eval_steps"] if name in FOURROOMS else a["eval_steps"]
     assert len(history[1]) >= 1, "no evaluation before the checkpoint: the test would not see its RNG"
+
+
+# --- Ctrl-C: a real SIGINT (signal.raise_signal) just before the env step of a chosen global step -------------
+def env_step_line(name):
+    """Line number of the main loop's env step (the last `... = env.step(action)` of the script)."""
+    lines = (ROOT / "algorithms" / f"{name}.py").read_text().splitlines()
+    return [i + 1 for i, line in enumerate(lines) if line.strip().startswith("next_obs, reward") and
+            "= env.step(action)" in line][-1]
+
+
+def press_ctrl_c(name, argv, monkeypatch, step, presses):
+    """Run the script with `presses` Ctrl-Cs during env step `step`; it must exit 130."""
+    script, line = Script(name, monkeypatch), env_step_line(name)
+
+    def watcher(namespace, lineno):
+        if lineno == line and namespace["global_step"] == step:
+            for _ in range(presses):  # the handler runs inside raise_signal: the second press meets the first's
+                signal.raise_signal(signal.SIGINT)
+
+    script.watch(watcher)
+    with pytest.raises(SystemExit) as stopped:
+        script.run(argv)
+    assert stopped.value.code == 130
+
+
+def state_after(name, argv, monkeypatch, step):
+    """The fingerprint of the script's namespace at the end of env step `step` (the next pass's first line)."""
+    script, line, captured = Script(name, monkeypatch), main_loop_first_line(name), {}
+
+    def watcher(namespace, lineno):
+        if lineno == line and namespace["global_step"] == step + 1:
+            captured["state"] = snapshot(namespace)
+            raise Stop
+
+    script.watch(watcher)
+    script.run(argv)
+    return captured["state"]
+
+
+# mid-episode steps: 150 steps into a body's 1000-step episode (after learning starts), 13 into a 25-step one
+MID_EPISODE = {"td3": 850, "sf": 850, "dqn_sf_sc": 63}
+
+
+@pytest.mark.parametrize("name", MID_EPISODE)
+def test_ctrl_c_checkpoints_the_running_episode_and_the_resumed_run_continues_it(name, tmp_path, monkeypatch,
+                                                                                 one_thread, capsys):
+    """One Ctrl-C mid-episode: the run ends that step with a checkpoint of it (the message says which step it
+    holds), and the resumed run, at the end of that step, equals the uninterrupted run there, name by name
+    (the env's simulator state and the running episode's observation, return and length included)."""
+    step, argv = MID_EPISODE[name], [*script_args(name), "--no-progress"]
+    a = state_after(name, [*argv, "--runs-dir", tmp_path / "a"], monkeypatch, step)
+    press_ctrl_c(name, [*argv, "--runs-dir", tmp_path / "b"], monkeypatch, step, presses=1)
+    (run_dir,) = (tmp_path / "b").iterdir()
+    err = capsys.readouterr().err
+    assert "stopping at the end of this step, with a checkpoint of it (Ctrl-C again to stop now)" in err
+    assert err.rstrip().splitlines()[-1] == (f"interrupted at step {step}; the checkpoint holds step {step}; "
+                                             f"resume with: python {ROOT / 'algorithms' / name}.py --resume {run_dir}")
+    loop = torch.load(run_dir / "checkpoint.pt", weights_only=False)["loop"]
+    assert loop["global_step"] == step and loop["episode_length"] > 0  # mid-episode
+    b = state_after(name, ["--resume", run_dir, "--no-progress"], monkeypatch, step)
+    for state in (a, b):  # an evaluation episode always starts with a reset: the simulator's last state is stale
+        state["eval_env"][1].pop("physics", None)
+    shared = set(a) & set(b) - {"saved_step"}
+    assert {"stateful", "env", "obs", "episode_return", "episode_length", "<global rngs>"} <= shared
+    diffs = [d for k in sorted(shared) for d in differences(a[k], b[k], k)]
+    assert not diffs, "resumed != uninterrupted after a Ctrl-C mid-episode:\n" + "\n".join(diffs[:20])
+
+
+def test_a_second_ctrl_c_stops_at_once_without_a_checkpoint(tmp_path, monkeypatch, one_thread, capsys):
+    """Two Ctrl-Cs within one step, before any checkpoint: "interrupted" at once (that step unfinished), exit
+    130, no traceback, and the last line says there is no checkpoint to resume from."""
+    press_ctrl_c("dqn", [*FOURROOMS_ARGS, "--no-progress", "--runs-dir", tmp_path], monkeypatch, 20, presses=2)
+    (run_dir,) = tmp_path.iterdir()
+    result = json.loads((run_dir / "summary.json").read_text())
+    assert result["status"] == "interrupted" and result["global_step"] == 20
+    assert not (run_dir / "checkpoint.pt").exists()
+    err = capsys.readouterr().err
+    assert "Traceback" not in err
+    assert err.rstrip().splitlines()[-1] == "interrupted at step 20; no checkpoint was written yet"
