@@ -645,7 +645,7 @@ if __name__ == "__main__":
             rb.start_episode(obs)
             episode_return, episode_length = 0.0, 0
         every = args.checkpoint_frequency or math.inf  # a checkpoint at the first episode end after each multiple
-        next_checkpoint = (start_step // every + 1) * every
+        next_checkpoint = checkpoint["loop"]["next_checkpoint"] if checkpoint else every  # Ctrl-C's skips none
         checkpoint_due = False
         progress = Progress(args.total_timesteps, args.learning_starts, start_step)
         for global_step in range(start_step + 1, args.total_timesteps + 1):
@@ -719,6 +719,7 @@ if __name__ == "__main__":
                 eval_time += time.time() - eval_start
 
             if checkpoint_due or stop_requested:  # a periodic one at an episode's end, Ctrl-C's at any step
+                next_checkpoint = (global_step // every + 1) * every if checkpoint_due else next_checkpoint
                 writer.flush()  # what was logged up to here is kept; a resumed run purges only later steps
                 save_checkpoint(run_dir / "checkpoint.pt", dict(
                     args=dataclasses.asdict(args), run_name=run_name,
@@ -729,9 +730,10 @@ if __name__ == "__main__":
                              eval=eval_rng.bit_generator.state),
                     loop=dict(global_step=global_step, n_updates=n_updates, last_return=last_return, history=history,
                               obs=obs, episode_return=episode_return, episode_length=episode_length,
+                              next_checkpoint=next_checkpoint,
                               losses=losses, eval_time=eval_time, elapsed=time.time() - start_time,
                               compile_time=compile_time + sum(fn.seconds for fn in compiled))))
-                next_checkpoint, checkpoint_due, saved_step = (global_step // every + 1) * every, False, global_step
+                checkpoint_due, saved_step = False, global_step
                 if stop_requested:
                     status = "interrupted"
                     break

@@ -261,9 +261,13 @@ def test_ctrl_c_checkpoints_the_running_episode_and_the_resumed_run_continues_it
     loop = torch.load(run_dir / "checkpoint.pt", weights_only=False)["loop"]
     assert loop["global_step"] == step and loop["episode_length"] > 0  # mid-episode
     b = state_after(name, ["--resume", run_dir, "--no-progress"], monkeypatch, step)
-    for state in (a, b):  # an evaluation episode always starts with a reset: the simulator's last state is stale
-        state["eval_env"][1].pop("physics", None)
-    shared = set(a) & set(b) - {"saved_step"}
+    for state in (a, b):  # stale: the simulator's last state (an evaluation starts with a reset), and the eval
+        evaluation = state["eval_env"][1]  # env's action space, unseeded and never drawn from, differs by run
+        evaluation.pop("physics", None)
+        evaluation.pop("action_space")
+        evaluation["state_dict"][1].pop("action_space")
+        state["args"][1].pop("runs_dir")
+    shared = set(a) & set(b) - {"saved_step", "run_name", "run_dir"}
     assert {"stateful", "env", "obs", "episode_return", "episode_length", "<global rngs>"} <= shared
     diffs = [d for k in sorted(shared) for d in differences(a[k], b[k], k)]
     assert not diffs, "resumed != uninterrupted after a Ctrl-C mid-episode:\n" + "\n".join(diffs[:20])
