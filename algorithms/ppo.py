@@ -438,7 +438,7 @@ if __name__ == "__main__":
 
     eval_steps, eval_returns, losses, status, error, train_envs, eval_env = [], [], {}, "ok", None, [], None
     global_step, n_updates, iteration, eval_time, last_return, start_iteration = 0, 0, 0, 0.0, None, 0
-    start_time, stop_requested = time.time(), False
+    start_time, stop_requested, saved_step = time.time(), False, None  # saved_step: the checkpoint's step
     compiled, compile_time = [], 0.0  # --compile: the compiled functions; seconds compiling before a --resume
 
     def request_stop(signum, frame):
@@ -528,6 +528,7 @@ if __name__ == "__main__":
             torch.set_rng_state(rng["torch"])
             if rng["cuda"] is not None:
                 torch.cuda.set_rng_state_all(rng["cuda"])
+            saved_step = global_step
         else:
             episode_starts, episode_actions = [None] * args.num_envs, [[] for _ in range(args.num_envs)]
             for i, env in enumerate(train_envs):  # built with seed + i: the first reset is seeded
@@ -643,7 +644,7 @@ if __name__ == "__main__":
                               eval_time=eval_time, episode_returns=episode_returns, episode_lengths=episode_lengths,
                               compile_time=compile_time + sum(fn.seconds for fn in compiled),
                               elapsed=time.time() - start_time)))
-                next_checkpoint = (global_step // every + 1) * every
+                next_checkpoint, saved_step = (global_step // every + 1) * every, global_step
                 if stop_requested:
                     status = "interrupted"
                     break
@@ -675,8 +676,8 @@ if __name__ == "__main__":
             if opened is not None:
                 opened.close()
     if status == "interrupted":
-        where = (f"resume with: python {sys.argv[0]} --resume {run_dir}" if (run_dir / "checkpoint.pt").is_file()
-                 else "no checkpoint was written yet")
+        where = (f"the checkpoint holds step {saved_step}; resume with: python {sys.argv[0]} --resume {run_dir}"
+                 if saved_step is not None else "no checkpoint was written yet")
         print(f"interrupted at step {global_step}; {where}", file=sys.stderr)
         sys.exit(130)
     (run_dir / "checkpoint.pt").unlink(missing_ok=True)  # finished: nothing to resume

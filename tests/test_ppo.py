@@ -267,6 +267,8 @@ def test_ctrl_c_mid_episode_checkpoints_and_resumes_to_the_same_numbers(tmp_path
     assert s["status"] == "interrupted" and s["global_step"] % 512 == 0 and s["global_step"] < 4608
     checkpoint = torch.load(run_dir / "checkpoint.pt", weights_only=False)
     assert 0 < len(checkpoint["episode_actions"][0]) < 1000  # mid-episode: the resume replays it
+    assert f"interrupted at step {s['global_step']}; the checkpoint holds step {checkpoint['loop']['global_step']}" \
+           in output and checkpoint["loop"]["global_step"] == s["global_step"]
     proc, _ = run_script("ppo", ["--resume", run_dir], tmp_path / "runs")
     assert proc.returncode == 0, proc.stderr[-3000:]
     assert_same_run(run_dir, reference)
