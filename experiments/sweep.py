@@ -278,7 +278,7 @@ def launch(run, cell_dir, algorithms_dir, threads=None, ignore=(signal.SIGUSR2,)
 def ignore_signals(signals):
     """In the run's process before exec (the setting survives exec): Slurm signals every process of a job step, its
     own process group or not: USR2 at the time limit (--signal), SIGTERM on pre-emption (without
-    preempt_send_user_signal). Either would kill the script mid-episode; the job stops it with SIGINT instead."""
+    preempt_send_user_signal). Either would kill the script without a checkpoint; the job stops it with SIGINT instead."""
     for sig in signals:
         signal.signal(sig, signal.SIG_IGN)
 
@@ -409,7 +409,7 @@ def run_local(runs, runs_dir, algorithms_dir, workers, threads, interval=10.0):
                 last_line = time.time()
             time.sleep(0.2)
     except KeyboardInterrupt:  # passed on to the runs: they checkpoint at the end of their episode and exit
-        print("sweep: stopping; each run writes a checkpoint at the end of its episode (Ctrl-C again to stop now)",
+        print("sweep: stopping; each run writes a checkpoint at the end of its current step (Ctrl-C again to stop now)",
               file=sys.stderr, flush=True)
         for proc, _ in running.values():
             if proc.poll() is None:
