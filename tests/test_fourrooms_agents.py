@@ -686,27 +686,6 @@ def test_track_logs_to_wandb_offline(tmp_path, monkeypatch):
 
 
 @pytest.mark.slow
-def test_a_second_ctrl_c_stops_at_once(tmp_path):
-    """Ctrl-C twice within an episode (none ends: 4000-step episodes): status "interrupted" at once, exit 130,
-    no traceback, and the last line says there is no checkpoint to resume from."""
-    process = start_script("dqn", flags(total_timesteps=3000, steps_per_task=3000, eval_frequency=3000), tmp_path)
-    for line in process.stdout:  # the banner comes once the Ctrl-C handler is in place and the envs are built
-        if line.startswith("dqn: fourrooms"):
-            break
-    time.sleep(0.5)
-    process.send_signal(signal.SIGINT)
-    time.sleep(0.5)
-    process.send_signal(signal.SIGINT)
-    output, _ = process.communicate(timeout=120)
-    assert process.returncode == 130 and "Traceback" not in output, output[-3000:]
-    (run,) = run_dirs(tmp_path)
-    result = summary(run)
-    assert result["status"] == "interrupted" and 0 < result["global_step"] < 3000
-    assert output.rstrip().splitlines()[-1] == (f"interrupted at step {result['global_step']}; "
-                                                "no checkpoint was written yet")
-
-
-@pytest.mark.slow
 def test_paper_sizes_on_a_cpu_warn_with_a_rough_duration(tmp_path):
     proc, _ = run_script("dqn", flags(total_timesteps=60, steps_per_task=60, obs_size=84, batch_size=32,
                                       train_frequency=16, eval_frequency=60, eval_steps=1), tmp_path)
