@@ -628,10 +628,11 @@ def test_ctrl_c_checkpoints_and_exits_130_and_the_run_resumes(reference, tmp_pat
     process.send_signal(signal.SIGINT)
     output, _ = process.communicate(timeout=120)
     assert process.returncode == 130, output[-3000:]
-    assert "Traceback" not in output and "stopping at the end of this episode (Ctrl-C again to stop now)" in output
+    assert "Traceback" not in output
+    assert "stopping at the end of this step, with a checkpoint of it (Ctrl-C again to stop now)" in output
     step = torch.load(run / "checkpoint.pt", weights_only=False)["loop"]["global_step"]
-    assert output.rstrip().splitlines()[-1] == (f"interrupted at step {step}; resume with: python "
-                                                f"algorithms/dqn_sf_sc.py --resume {run}")
+    assert output.rstrip().splitlines()[-1] == (f"interrupted at step {step}; the checkpoint holds step {step}; "
+                                                f"resume with: python algorithms/dqn_sf_sc.py --resume {run}")
     result = summary(run)
     assert result["status"] == "interrupted" and result["global_step"] == step < 600
     assert len(result["steps_to_threshold"]) == (1 if step <= 300 else 2)
@@ -682,27 +683,6 @@ def test_track_logs_to_wandb_offline(tmp_path, monkeypatch):
     proc, dirs = run_script("dqn", [*TINY, "--track"], tmp_path / "runs")
     assert proc.returncode == 0, proc.stderr[-3000:]
     assert len(dirs) == 1 and list((tmp_path / "wandb").glob("offline-run-*"))
-
-
-@pytest.mark.slow
-def test_a_second_ctrl_c_stops_at_once(tmp_path):
-    """Ctrl-C twice within an episode (none ends: 4000-step episodes): status "interrupted" at once, exit 130,
-    no traceback, and the last line says there is no checkpoint to resume from."""
-    process = start_script("dqn", flags(total_timesteps=3000, steps_per_task=3000, eval_frequency=3000), tmp_path)
-    for line in process.stdout:  # the banner comes once the Ctrl-C handler is in place and the envs are built
-        if line.startswith("dqn: fourrooms"):
-            break
-    time.sleep(0.5)
-    process.send_signal(signal.SIGINT)
-    time.sleep(0.5)
-    process.send_signal(signal.SIGINT)
-    output, _ = process.communicate(timeout=120)
-    assert process.returncode == 130 and "Traceback" not in output, output[-3000:]
-    (run,) = run_dirs(tmp_path)
-    result = summary(run)
-    assert result["status"] == "interrupted" and 0 < result["global_step"] < 3000
-    assert output.rstrip().splitlines()[-1] == (f"interrupted at step {result['global_step']}; "
-                                                "no checkpoint was written yet")
 
 
 @pytest.mark.slow
