@@ -30,6 +30,7 @@ be copied next to one algorithm script.
 
 import contextlib
 import copy
+import dataclasses
 import difflib
 import io
 import logging
@@ -37,6 +38,7 @@ import math
 import os
 import sys
 import warnings
+from typing import Optional
 
 import gymnasium as gym
 import numpy as np
@@ -615,16 +617,61 @@ def env_ids():
     return [*BODIES, FOURROOMS, *(f"{domain}-{task}" for domain, task in _suite().ALL_TASKS)]
 
 
-def check_env_id(env_id):
-    """Raise ValueError (naming the short ids and a close match, if any) unless make_env knows env_id."""
-    if env_id in BODIES or env_id == FOURROOMS:
+def check_env_id(env_id, fourrooms=True):
+    """Raise ValueError (naming the short ids and a close match, if any) unless make_env knows env_id;
+    fourrooms=False: a body script's check (four rooms neither accepted nor listed)."""
+    if env_id in BODIES or (fourrooms and env_id == FOURROOMS):
         return
     if isinstance(env_id, str) and "-" in env_id and tuple(env_id.split("-", 1)) in _suite().ALL_TASKS:
         return
-    close = difflib.get_close_matches(str(env_id), env_ids(), n=1)
+    known = [i for i in env_ids() if fourrooms or i != FOURROOMS]
+    close = difflib.get_close_matches(str(env_id), known, n=1)
     hint = f"; did you mean {close[0]!r}?" if close else ""
-    raise ValueError(f"unknown env id {env_id!r}; valid: {', '.join(BODIES)}, {FOURROOMS}, "
+    raise ValueError(f"unknown env id {env_id!r}; valid: {', '.join(BODIES)}, {f'{FOURROOMS}, ' * fourrooms}"
                      f"or any dm_control domain-task (e.g. walker-walk){hint}")
+
+
+RESUME_FLAGS = ("--resume", "--progress", "--no-progress", "--runs-dir")  # --runs-dir: ignored, the run stays put
+
+
+def parse_cli(cls, argv):
+    """tyro.cli(cls, args=argv), its errors as one-line ValueErrors (--help stays tyro's). An int flag also
+    takes a float literal of an integer (1e5, 2.5e6); with --resume, only RESUME_FLAGS (docs/runs.md)."""
+    import tyro
+
+    argv = list(argv)
+    if "-h" in argv or "--help" in argv:
+        return tyro.cli(cls, args=argv)
+    ints = {f"--{f.name.replace('_', '-')}" for f in dataclasses.fields(cls) if f.type in (int, Optional[int])}
+    for i, token in enumerate(argv):
+        flag, eq, value = token.partition("=") if token.startswith("--") else (argv[i - 1] if i else "", "", token)
+        if flag in ints and _integral(value):
+            argv[i] = f"{flag}={_integral(value)}" if eq else _integral(value)
+    text = io.StringIO()
+    try:
+        with contextlib.redirect_stderr(text), contextlib.redirect_stdout(text):
+            args = tyro.cli(cls, args=argv)
+    except SystemExit:  # tyro's box: its title, a rule, the message (wrapped), a blank line or a rule, ...
+        lines = [line.strip(" \u2502\u256d\u256e\u2570\u256f") for line in text.getvalue().splitlines()]
+        rules = [i for i, line in enumerate(lines) if line and set(line) <= set("-\u2500 ")]
+        body = lines[rules[0] + 1:rules[1]] if len(rules) > 1 else lines
+        message = " ".join(line for line in body[:body.index("")] if line) if "" in body else " ".join(body)
+        message = message.removeprefix("Error parsing ") or "bad arguments"
+        raise ValueError(f"{message[0].lower()}{message[1:]} (see --help)") from None
+    others = [t.split("=")[0] for t in argv if t.startswith("-") and t.split("=")[0] not in RESUME_FLAGS]
+    if getattr(args, "resume", None) is not None and others:
+        raise ValueError(f"--resume continues a run with its own arguments; it takes no {', '.join(others)} "
+                         f"(only --progress / --no-progress)")
+    return args
+
+
+def _integral(text):
+    """'100000' for '1e5' or '1.0e5'; None for anything else (tyro reads plain ints, and refuses the rest)."""
+    try:
+        value = float(text)
+    except ValueError:
+        return None
+    return str(int(value)) if math.isfinite(value) and value == int(value) and not text.lstrip("+-").isdigit() else None
 
 
 def make_env(env_id, drift="periodic", severity="severe", seed=0, **overrides):

@@ -40,11 +40,17 @@ import numpy as np
 import torch
 import torch.nn as nn
 import torch.nn.functional as F
-import tyro
 from torch.utils.tensorboard import SummaryWriter
 
 sys.path.append(str(Path(__file__).resolve().parent.parent))
-import envs  # noqa: E402
+try:  # the shared modules: a copied script needs them beside it
+    import envs  # noqa: E402
+except ModuleNotFoundError as e:
+    if e.name not in ("envs", "consolidation"):
+        raise
+    print(f"error: {Path(__file__).name} needs {e.name}.py: copy it from the repository beside the script",
+          file=sys.stderr)
+    sys.exit(2)
 
 
 @dataclass
@@ -178,8 +184,10 @@ def validate(args):
         raise ValueError(f"--gamma must be in (0, 1], got {args.gamma}")
     if not 0 <= args.end_e <= args.start_e <= 1 or not 0 <= args.eval_epsilon <= 1:
         raise ValueError("epsilons must satisfy 0 <= end_e <= start_e <= 1 and 0 <= eval_epsilon <= 1")
-    if not 0 <= args.max_slip <= 1 or args.obs_size < 8:
-        raise ValueError("--max-slip must be in [0, 1] and --obs-size >= 8")
+    if not 0 <= args.max_slip <= 1:
+        raise ValueError(f"--max-slip must be in [0, 1], got {args.max_slip}")
+    if args.obs_size < 8:
+        raise ValueError(f"--obs-size must be >= 8, got {args.obs_size}")
     if args.cudagraphs and not (args.cuda and torch.cuda.is_available()):
         raise ValueError("--cudagraphs needs a CUDA device (and --cuda)")
     if args.track and importlib.util.find_spec("wandb") is None:
@@ -190,6 +198,27 @@ def fail(message):
     """Bad input: one line and exit status 2, before any work (no run folder, no traceback)."""
     print(f"error: {message}", file=sys.stderr)
     sys.exit(2)
+
+
+def parse_args(argv=None):
+    """Args from the command line, or with --resume the run's own, and its checkpoint (docs/runs.md#resuming).
+    Bad input: a ValueError of one line, before any work."""
+    args, checkpoint = envs.parse_cli(Args, sys.argv[1:] if argv is None else argv), None
+    if args.resume is not None:  # continue that run with its own arguments
+        run_dir = Path(args.resume)
+        finished = run_dir / "summary.json"
+        if not run_dir.is_dir():
+            raise ValueError(f"--resume {args.resume}: no such folder")
+        if finished.is_file() and json.loads(finished.read_text())["status"] == "ok":
+            raise ValueError(f"--resume {args.resume}: that run has already finished")
+        if not (run_dir / "checkpoint.pt").is_file():
+            raise ValueError(f"--resume {args.resume}: no checkpoint.pt in that folder")
+        checkpoint = torch.load(run_dir / "checkpoint.pt", weights_only=False)
+        args = Args(**{**checkpoint["args"], "progress": args.progress, "resume": args.resume})
+    if args.total_timesteps is None:
+        args.total_timesteps = len(args.tasks) * args.steps_per_task
+    validate(args)
+    return args, checkpoint
 
 
 # ----------------------------------------------------------------------------------------------------------
@@ -554,21 +583,8 @@ class Progress:
 
 
 if __name__ == "__main__":
-    args = tyro.cli(Args)
-    checkpoint = None
-    if args.resume is not None:  # continue that run with its own arguments
-        run_dir = Path(args.resume)
-        finished = run_dir / "summary.json"
-        if finished.is_file() and json.loads(finished.read_text())["status"] == "ok":
-            fail(f"--resume {args.resume}: that run has already finished")
-        if not (run_dir / "checkpoint.pt").is_file():
-            fail(f"--resume {args.resume}: no checkpoint.pt in that folder")
-        checkpoint = torch.load(run_dir / "checkpoint.pt", weights_only=False)
-        args = Args(**{**checkpoint["args"], "progress": args.progress, "resume": args.resume})
-    if args.total_timesteps is None:
-        args.total_timesteps = len(args.tasks) * args.steps_per_task
     try:
-        validate(args)
+        args, checkpoint = parse_args()
     except ValueError as e:
         fail(e)
     if checkpoint:
@@ -636,9 +652,10 @@ if __name__ == "__main__":
 
         sizes = [f"obs {args.obs_size}x{args.obs_size}", f"feature {args.feature_dim}, hidden {args.hidden_dim}",
                  f"batch {args.batch_size}"]
+        resumed = f"; resumed at step {checkpoint['loop']['global_step']}" if checkpoint else ""
         print(f"{args.exp_name}: {args.env_id}, drift {args.drift} ({args.severity}), seed {args.seed}, "
-              f"device {device}, {', '.join(sizes)}, {args.total_timesteps} steps; run folder {run_dir}",
-              file=sys.stderr, flush=True)
+              f"device {device}, {', '.join(sizes)}, {args.total_timesteps} steps; run folder {run_dir}"
+              f"{resumed}", file=sys.stderr, flush=True)
         if device.type == "cpu" and args.obs_size * args.batch_size >= 84 * 32:  # the paper's sizes
             x, tic = torch.zeros((args.batch_size, *obs_shape), dtype=torch.uint8), time.time()
             for _ in range(3):

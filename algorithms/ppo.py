@@ -29,12 +29,18 @@ import numpy as np
 import torch
 import torch.nn as nn
 import torch.optim as optim
-import tyro
 from torch.distributions.normal import Normal
 from torch.utils.tensorboard import SummaryWriter
 
 sys.path.append(str(Path(__file__).resolve().parent.parent))
-import envs  # noqa: E402
+try:  # the shared modules: a copied script needs them beside it
+    import envs  # noqa: E402
+except ModuleNotFoundError as e:
+    if e.name not in ("envs", "consolidation"):
+        raise
+    print(f"error: {Path(__file__).name} needs {e.name}.py: copy it from the repository beside the script",
+          file=sys.stderr)
+    sys.exit(2)
 
 EPISODE_STEPS = 1000  # the suite's episodes (paper Appendix E.2): episodes_per_change of them make a drift block
 
@@ -135,9 +141,9 @@ def paper_budget(env_id):
 
 def validate(args):
     """Refuse bad input before any work (ValueError saying what is wrong)."""
-    envs.check_env_id(args.env_id)
     if args.env_id == envs.FOURROOMS:
         raise ValueError("this script is for the DeepMind Control bodies; four rooms has discrete actions")
+    envs.check_env_id(args.env_id, fourrooms=False)
     positive = ["total_timesteps", "num_envs", "num_steps", "num_minibatches", "update_epochs", "hidden_dim",
                 "learning_rate", "max_grad_norm", "obs_clip", "eval_frequency", "eval_episodes", "episodes_per_change"]
     positive += ["drift_period"] if args.drift_period is not None else []
@@ -167,6 +173,27 @@ def fail(message):
     """Bad input: one line and exit status 2, before any work (no run folder, no traceback)."""
     print(f"error: {message}", file=sys.stderr)
     sys.exit(2)
+
+
+def parse_args(argv=None):
+    """Args from the command line, or with --resume the run's own, and its checkpoint (docs/runs.md#resuming).
+    Bad input: a ValueError of one line, before any work."""
+    args, checkpoint = envs.parse_cli(Args, sys.argv[1:] if argv is None else argv), None
+    if args.resume is not None:  # continue that run with its own arguments
+        run_dir = Path(args.resume)
+        finished = run_dir / "summary.json"
+        if not run_dir.is_dir():
+            raise ValueError(f"--resume {args.resume}: no such folder")
+        if finished.is_file() and json.loads(finished.read_text())["status"] == "ok":
+            raise ValueError(f"--resume {args.resume}: that run has already finished")
+        if not (run_dir / "checkpoint.pt").is_file():
+            raise ValueError(f"--resume {args.resume}: no checkpoint.pt in that folder")
+        checkpoint = torch.load(run_dir / "checkpoint.pt", weights_only=False)
+        args = Args(**{**checkpoint["args"], "progress": args.progress, "resume": args.resume})
+    if args.total_timesteps is None:
+        args.total_timesteps = paper_budget(args.env_id)
+    validate(args)
+    return args, checkpoint
 
 
 class RunningMeanStd:
@@ -390,21 +417,8 @@ class Progress:
 
 
 if __name__ == "__main__":
-    args = tyro.cli(Args)
-    checkpoint = None
-    if args.resume is not None:  # continue that run with its own arguments
-        run_dir = Path(args.resume)
-        finished = run_dir / "summary.json"
-        if finished.is_file() and json.loads(finished.read_text())["status"] == "ok":
-            fail(f"--resume {args.resume}: that run has already finished")
-        if not (run_dir / "checkpoint.pt").is_file():
-            fail(f"--resume {args.resume}: no checkpoint.pt in that folder")
-        checkpoint = torch.load(run_dir / "checkpoint.pt", weights_only=False)
-        args = Args(**{**checkpoint["args"], "progress": args.progress, "resume": args.resume})
-    if args.total_timesteps is None:
-        args.total_timesteps = paper_budget(args.env_id)
     try:
-        validate(args)
+        args, checkpoint = parse_args()
     except ValueError as e:
         fail(e)
     batch_size = args.num_envs * args.num_steps
@@ -498,9 +512,10 @@ if __name__ == "__main__":
 
         sizes = [f"hidden {args.hidden_dim}", f"{args.num_envs} envs x {args.num_steps} steps",
                  f"minibatch {minibatch_size}"]
+        resumed = f"; resumed at step {checkpoint['loop']['global_step']}" if checkpoint else ""
         print(f"{args.exp_name}: {args.env_id}, drift {args.drift} ({args.severity}), seed {args.seed}, "
               f"device {device}, {', '.join(sizes)}, {final_step} samples ({num_iterations} iterations); "
-              f"run folder {run_dir}", file=sys.stderr, flush=True)
+              f"run folder {run_dir}{resumed}", file=sys.stderr, flush=True)
 
         raw_obs = np.zeros((args.num_envs, obs_dim), np.float32)  # the obs each env is at, unnormalised
         episode_returns, episode_lengths = [0.0] * args.num_envs, [0] * args.num_envs

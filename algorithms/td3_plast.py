@@ -37,11 +37,17 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 import torch.optim as optim
-import tyro
 from torch.utils.tensorboard import SummaryWriter
 
 sys.path.append(str(Path(__file__).resolve().parent.parent))
-import envs  # noqa: E402
+try:  # the shared modules: a copied script needs them beside it
+    import envs  # noqa: E402
+except ModuleNotFoundError as e:
+    if e.name not in ("envs", "consolidation"):
+        raise
+    print(f"error: {Path(__file__).name} needs {e.name}.py: copy it from the repository beside the script",
+          file=sys.stderr)
+    sys.exit(2)
 
 
 @dataclass
@@ -134,9 +140,9 @@ def paper_budget(env_id):
 
 def validate(args):
     """Refuse bad input before any work (ValueError saying what is wrong)."""
-    envs.check_env_id(args.env_id)
     if args.env_id == envs.FOURROOMS:
         raise ValueError("this script is for the DeepMind Control bodies; four rooms has discrete actions")
+    envs.check_env_id(args.env_id, fourrooms=False)
     positive = ["total_timesteps", "buffer_size", "batch_size", "hidden_dim", "n_step", "train_frequency",
                 "eval_frequency", "eval_episodes", "learning_rate", "tau", "episodes_per_change"]
     positive += ["drift_period"] if args.drift_period is not None else []
@@ -165,6 +171,27 @@ def fail(message):
     """Bad input: one line and exit status 2, before any work (no run folder, no traceback)."""
     print(f"error: {message}", file=sys.stderr)
     sys.exit(2)
+
+
+def parse_args(argv=None):
+    """Args from the command line, or with --resume the run's own, and its checkpoint (docs/runs.md#resuming).
+    Bad input: a ValueError of one line, before any work."""
+    args, checkpoint = envs.parse_cli(Args, sys.argv[1:] if argv is None else argv), None
+    if args.resume is not None:  # continue that run with its own arguments
+        run_dir = Path(args.resume)
+        finished = run_dir / "summary.json"
+        if not run_dir.is_dir():
+            raise ValueError(f"--resume {args.resume}: no such folder")
+        if finished.is_file() and json.loads(finished.read_text())["status"] == "ok":
+            raise ValueError(f"--resume {args.resume}: that run has already finished")
+        if not (run_dir / "checkpoint.pt").is_file():
+            raise ValueError(f"--resume {args.resume}: no checkpoint.pt in that folder")
+        checkpoint = torch.load(run_dir / "checkpoint.pt", weights_only=False)
+        args = Args(**{**checkpoint["args"], "progress": args.progress, "resume": args.resume})
+    if args.total_timesteps is None:
+        args.total_timesteps = paper_budget(args.env_id)
+    validate(args)
+    return args, checkpoint
 
 
 class ReplayBuffer:
@@ -413,21 +440,8 @@ class Progress:
 
 
 if __name__ == "__main__":
-    args = tyro.cli(Args)
-    checkpoint = None
-    if args.resume is not None:  # continue that run with its own arguments
-        run_dir = Path(args.resume)
-        finished = run_dir / "summary.json"
-        if finished.is_file() and json.loads(finished.read_text())["status"] == "ok":
-            fail(f"--resume {args.resume}: that run has already finished")
-        if not (run_dir / "checkpoint.pt").is_file():
-            fail(f"--resume {args.resume}: no checkpoint.pt in that folder")
-        checkpoint = torch.load(run_dir / "checkpoint.pt", weights_only=False)
-        args = Args(**{**checkpoint["args"], "progress": args.progress, "resume": args.resume})
-    if args.total_timesteps is None:
-        args.total_timesteps = paper_budget(args.env_id)
     try:
-        validate(args)
+        args, checkpoint = parse_args()
     except ValueError as e:
         fail(e)
     if checkpoint:
@@ -497,9 +511,10 @@ if __name__ == "__main__":
                 return actor(torch.as_tensor(obs, device=device)[None]).cpu().numpy()[0]
 
         sizes = [f"hidden {args.hidden_dim}", f"batch {args.batch_size}"]
+        resumed = f"; resumed at step {checkpoint['loop']['global_step']}" if checkpoint else ""
         print(f"{args.exp_name}: {args.env_id}, drift {args.drift} ({args.severity}), seed {args.seed}, "
-              f"device {device}, {', '.join(sizes)}, {args.total_timesteps} steps; run folder {run_dir}",
-              file=sys.stderr, flush=True)
+              f"device {device}, {', '.join(sizes)}, {args.total_timesteps} steps; run folder {run_dir}"
+              f"{resumed}", file=sys.stderr, flush=True)
         if device.type == "cpu" and max(args.hidden_dim, args.batch_size) >= 1024:  # the paper's sizes
             x, a, tic = torch.ones(args.batch_size, obs_dim), torch.ones(args.batch_size, act_dim), time.time()
             for _ in range(3):
