@@ -839,6 +839,35 @@ def refusals(runs, runs_dir):
     return out
 
 
+def refused_flags(runs, algorithms_dir):
+    """[(run, why)] of the distinct (script, env, drift, severity, flag set) a script refuses, found without
+    running anything: each script is imported (its main loop is under __main__) and its parse_args, the tyro
+    parse and validate() a launch would do, is called on the cell's flags. Seeds do not change the answer."""
+    import importlib.util
+
+    out, modules, seen = [], {}, set()
+    for run in runs:
+        argv = ["--env-id", run.env_id, "--drift", run.drift, "--severity", run.severity, *run.flags]
+        if (run.script, *argv) in seen:
+            continue
+        seen.add((run.script, *argv))
+        if run.script not in modules:
+            path = Path(algorithms_dir) / f"{run.script}.py"
+            text = path.read_text() if path.is_file() else ""
+            modules[run.script] = None
+            if "\ndef parse_args(" in text and '\nif __name__ == "__main__":' in text:  # a script of this project
+                spec = importlib.util.spec_from_file_location(f"sweep_check_{run.script}", path)
+                modules[run.script] = importlib.util.module_from_spec(spec)
+                sys.modules[spec.name] = modules[run.script]  # tyro reads the Args docstrings through it
+                spec.loader.exec_module(modules[run.script])
+        try:
+            if modules[run.script] is not None:
+                modules[run.script].parse_args(argv)
+        except (ValueError, SystemExit) as e:
+            out.append((run, str(e)))
+    return out
+
+
 def missing_scripts(runs, algorithms_dir):
     """{script: ' (did you mean x?)' or ''} of the scripts not in algorithms_dir."""
     there = [p.stem for p in Path(algorithms_dir).glob("*.py")]
@@ -884,6 +913,12 @@ def main(argv=None):
         return 2
     if args.workers < 1:
         print(f"error: --workers must be >= 1, got {args.workers}", file=sys.stderr)
+        return 2
+    refused = refused_flags([r for r in runs if state(runs_dir / r.name)[0] != "done"], args.algorithms_dir)
+    if refused:  # one bad flag set fails every cell that has it: nothing is started
+        (run, why), more = refused[0], f" (and {len(refused) - 1} more)" if len(refused) > 1 else ""
+        print(f"error: {run.script} refuses flag set {run.flag_set!r} ({run.env_id}, {run.drift}, {run.severity})"
+              f"{more}: {why}; nothing was started", file=sys.stderr)
         return 2
     if args.backend == "slurm":
         problems = check_slurm(args)
