@@ -1,0 +1,40 @@
+"""The argument layer of every script, in process (no subprocess, nothing built): each bad input is a ValueError of
+one line (the script prints it as `error: ...` and exits 2, tests/test_continuous.py checks that end to end)."""
+import pytest
+
+from util import ROOT, load_script
+
+SCRIPTS = sorted(p.stem for p in (ROOT / "algorithms").glob("*.py"))
+FOURROOMS = [s for s in SCRIPTS if s.startswith("dqn")]
+CASES = [
+    (["--drift", "sideways"], "invalid choice 'sideways' for argument '--drift'. Expected one of ('periodic', "),
+    (["--severity", "3"], "invalid choice '3' for argument '--severity'"),
+    (["--batch-size", "abc"], "--batch-size: invalid literal for int() with base 10: 'abc' (see --help)"),
+    (["--no-such-flag", "1"], "unrecognized options: --no-such-flag, 1 (see --help)"),
+    (["--seed"], "missing value for argument '--seed'"),
+    (["--resume", "/no/such/folder"], "--resume /no/such/folder: no such folder"),
+    (["--resume", "/no/such/folder", "--seed", "3"], "--resume continues a run with its own arguments; it takes no "
+                                                      "--seed (only --progress / --no-progress)"),
+]
+
+
+@pytest.mark.parametrize("script", SCRIPTS)
+def test_bad_input_is_one_line(script):
+    module = load_script(script)
+    cases = CASES + ([(["--obs-size", "0"], "--obs-size must be >= 8, got 0")] if script in FOURROOMS else
+                     [(["--env-id", "nope"], "valid: cheetah, walker, quadruped, humanoid, or any dm_control"),
+                      (["--env-id", "fourrooms"], "four rooms has discrete actions")])
+    for argv, message in cases:
+        with pytest.raises(ValueError) as error:
+            module.parse_args(argv)
+        assert message in str(error.value) and "\n" not in str(error.value), (argv, str(error.value))
+
+
+@pytest.mark.parametrize("script", SCRIPTS)
+def test_an_int_flag_takes_1e5(script):
+    module = load_script(script)
+    args, checkpoint = module.parse_args(["--total-timesteps", "1e5", "--eval-frequency=2.5e4"])
+    assert (args.total_timesteps, args.eval_frequency, checkpoint) == (100_000, 25_000, None)
+    assert type(args.total_timesteps) is int
+    with pytest.raises(ValueError, match="--batch-size"):
+        module.parse_args(["--batch-size", "1.5"])  # not an integer: refused, not rounded
