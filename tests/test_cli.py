@@ -9,7 +9,7 @@ FOURROOMS = [s for s in SCRIPTS if s.startswith("dqn")]
 CASES = [
     (["--drift", "sideways"], "invalid choice 'sideways' for argument '--drift'. Expected one of ('periodic', "),
     (["--severity", "3"], "invalid choice '3' for argument '--severity'"),
-    (["--batch-size", "abc"], "--batch-size: invalid literal for int() with base 10: 'abc' (see --help)"),
+    (["--seed", "abc"], "--seed: invalid literal for int() with base 10: 'abc' (see --help)"),
     (["--no-such-flag", "1"], "unrecognized options: --no-such-flag, 1 (see --help)"),
     (["--seed"], "missing value for argument '--seed'"),
     (["--resume", "/no/such/folder"], "--resume /no/such/folder: no such folder"),
@@ -36,5 +36,5 @@ def test_an_int_flag_takes_1e5(script):
     args, checkpoint = module.parse_args(["--total-timesteps", "1e5", "--eval-frequency=2.5e4"])
     assert (args.total_timesteps, args.eval_frequency, checkpoint) == (100_000, 25_000, None)
     assert type(args.total_timesteps) is int
-    with pytest.raises(ValueError, match="--batch-size"):
-        module.parse_args(["--batch-size", "1.5"])  # not an integer: refused, not rounded
+    with pytest.raises(ValueError, match="--seed"):
+        module.parse_args(["--seed", "1.5"])  # not an integer: refused, not rounded
