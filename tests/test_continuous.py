@@ -680,24 +680,31 @@ def test_sc_checkpoint_holds_the_chain_of_exactly_the_right_params(uninterrupted
 @pytest.mark.slow
 @pytest.mark.parametrize("script,args,message", [
     ("sf_sc", ["--env-id", "cheetahh"], "error: unknown env id 'cheetahh'; valid: cheetah, walker, quadruped, "
-                                        "humanoid, fourrooms, or any dm_control domain-task"),
+                                        "humanoid, or any dm_control domain-task"),  # not four rooms: refused
     ("td3", ["--total-timesteps=-5"], "error: --total-timesteps must be > 0, got -5"),
     ("sf", ["--batch-size", "64", "--buffer-size", "32"], "error: --batch-size (64) must be <= --buffer-size (32)"),
     ("td3_sc", ["--num-consolidation-variables", "1"], "error: --num-consolidation-variables must be >= 2, got 1"),
     ("td3_sc", ["--consolidation-clip", "-1"], "error: --consolidation-clip must be >= 0 (0: off), got -1.0"),
     ("sf", ["--w-train-frequency", "3"], "error: --w-train-frequency (3) must be a multiple of --train-frequency"),
-    ("td3", ["--resume", "no/such/run"], "error: --resume no/such/run: no checkpoint.pt in that folder"),
-    ("td3", ["--drift", "sideways"], "invalid choice 'sideways' for argument '--drift'"),  # tyro: the choices
+    ("td3", ["--resume", "no/such/run"], "error: --resume no/such/run: no such folder"),
+    ("td3", ["--resume", "no/such/run", "--env-id", "cheetah"], "error: --resume continues a run with its own "
+                                                                 "arguments; it takes no --env-id"),
+    ("td3", ["--drift", "sideways"], "error: invalid choice 'sideways' for argument '--drift'"),  # tyro's choices
+    ("td3_cbp", ["--batch-size", "abc"], "error: --batch-size: invalid literal for int() with base 10: 'abc'"),  # tyro's
+    ("td3_plast", ["--no-such-flag"], "error: unrecognized options: --no-such-flag (see --help)"),  # one line
+    ("sf_ewc", ["--env-id", "fourrooms"], "error: this script is for the DeepMind Control bodies; four rooms"),
+    ("ppo", ["--total-timesteps", "1e6", "--learning-rate", "0"], "error: --learning-rate must be > 0"),  # 1e6: ok
     pytest.param("td3_sc", ["--cudagraphs"], "error: --cudagraphs needs a CUDA device (and --cuda)",
                  marks=pytest.mark.skipif(torch.cuda.is_available(), reason="CUDA is available here")),
     pytest.param("sf", ["--cudagraphs"], "error: --cudagraphs needs a CUDA device (and --cuda)",
                  marks=pytest.mark.skipif(torch.cuda.is_available(), reason="CUDA is available here")),
 ])
 def test_bad_input_one_line_exit_2_no_run_folder(script, args, message, tmp_path):
-    proc, dirs = run_script(script, ["--env-id", "cheetah", *args], tmp_path / "runs", timeout=120)
+    base = [] if "--resume" in args else ["--env-id", "cheetah"]  # --resume takes no other flag (but --runs-dir)
+    proc, dirs = run_script(script, [*base, *args], tmp_path / "runs", timeout=120)
     assert proc.returncode == 2, proc.stderr[-2000:]
-    assert message in proc.stderr.replace("\n", " ") or message in proc.stderr
-    assert "Traceback" not in proc.stderr
+    (line,) = proc.stderr.strip().splitlines()
+    assert line.startswith(message), line
     assert dirs == []  # refused before any work
     if script == "sf_sc":
         assert "did you mean 'cheetah'" in proc.stderr and "walker-walk," not in proc.stderr  # not 60 ids
@@ -732,7 +739,14 @@ def test_failed_run_still_writes_summary(script, tmp_path):
 
 @pytest.mark.slow
 def test_script_runs_when_copied_next_to_the_shared_modules(tmp_path):
-    """The design promise: copy one script with envs.py and consolidation.py anywhere and run it there."""
+    """The design promise: copy one script with envs.py and consolidation.py anywhere and run it there; a
+    missing one is named in one line."""
+    shutil.copy(ROOT / "algorithms" / "sf_sc.py", tmp_path)
+    for missing in ("envs", "consolidation"):
+        proc, dirs = run_script("sf_sc", ["--help"], tmp_path / "runs", cwd=tmp_path)
+        assert proc.returncode == 2 and dirs == [] and proc.stderr.strip().splitlines() == [
+            f"error: sf_sc.py needs {missing}.py: copy it from the repository beside the script"], proc.stderr
+        shutil.copy(ROOT / f"{missing}.py", tmp_path)
     for path in (ROOT / "algorithms" / "sf_sc.py", ROOT / "envs.py", ROOT / "consolidation.py"):
         shutil.copy(path, tmp_path)
     args = [*TINY, "--total-timesteps", "1000", "--eval-frequency", "1000"]  # later flags win in tyro

@@ -608,9 +608,11 @@ def test_resume_after_sigkill_ends_with_the_same_numbers(reference, tmp_path):
     process.kill()
     process.communicate()
     assert not (run / "summary.json").exists(), "the run finished before it was killed"
-    assert torch.load(run / "checkpoint.pt", weights_only=False)["loop"]["global_step"] < 600
+    step = torch.load(run / "checkpoint.pt", weights_only=False)["loop"]["global_step"]
+    assert step < 600
     proc, dirs = run_script("dqn_sf_sc", ["--resume", run], tmp_path / "elsewhere")
     assert proc.returncode == 0, proc.stderr[-3000:]
+    assert proc.stderr.splitlines()[0].endswith(f"; run folder {run}; resumed at step {step}")  # the banner
     assert dirs == [] and summary(run)["status"] == "ok"  # the run continues in its own folder
     assert_same_numbers(run, reference[0])
     proc, _ = run_script("dqn_sf_sc", ["--resume", run], tmp_path / "elsewhere")
@@ -657,7 +659,9 @@ def test_save_model_writes_the_live_parameters_only(dqn_sf, reference):
 @pytest.mark.slow
 @pytest.mark.parametrize("extra, message", [
     (["--batch-size", "2000"], "error: --batch-size (2000) must be <= --buffer-size (1000)"),
-    (["--resume", "no/such/run"], "error: --resume no/such/run: no checkpoint.pt in that folder"),
+    (["--obs-size", "0"], "error: --obs-size must be >= 8, got 0"),
+    (["--total-timesteps", "4e2", "--learning-starts", "4e2"], "error: --learning-starts (400) must be in "
+                                                                "[n_step (10), --total-timesteps (400))"),  # an int
     pytest.param(["--cudagraphs"], "error: --cudagraphs needs a CUDA device (and --cuda)",
                  marks=pytest.mark.skipif(torch.cuda.is_available(), reason="CUDA is available here")),
 ])
