@@ -330,6 +330,22 @@ def test_bad_input_exits_2_before_any_work(tmp_path, capsys):
     assert "error: cell td3__cheetah__periodic__severe__default__s1 was run with flags" in capsys.readouterr().err
 
 
+def test_a_flag_set_a_script_refuses_stops_the_sweep_before_anything_starts(tmp_path, capsys):
+    """Every distinct (script, env, drift, severity, flag set) goes through the script's own parse_args first:
+    a bad flag in one cell is one line naming it, exit 2, no cell folder (local or Slurm alike)."""
+    base = ["--scripts", "dqn", "--env-ids", "fourrooms", "--drifts", "none", "--seeds", "1", "2",
+            "--runs-dir", str(tmp_path / "runs"), "--algorithms-dir", str(ROOT / "algorithms")]
+    assert sweep.main([*base, "--flags", "ok=--total-timesteps 1e4 --learning-starts 100", "bad=--obs-size 4"]) == 2
+    assert capsys.readouterr().err.splitlines() == [  # one line for both seeds: checked once
+        "error: dqn refuses flag set 'bad' (fourrooms, none, severe): --obs-size must be >= 8, got 4; nothing was "
+        "started"]
+    assert not (tmp_path / "runs").exists()
+    assert sweep.main([*base, "--scripts", "td3", "--flags", "bad=--obs-size 8"]) == 2  # not a td3 flag
+    assert capsys.readouterr().err.splitlines() == [
+        "error: td3 refuses flag set 'bad' (fourrooms, none, severe): unrecognized options: --obs-size, 8 (see "
+        "--help); nothing was started"]
+
+
 def test_slurm_job_list_and_parameters(tmp_path):
     args = sweep.parse_args(["--backend", "slurm", "--partition", "gpu", "--time", "600", "--gpus", "2",
                              "--cpus-per-task", "4", "--array-parallelism", "10", "--signal-delay", "120"])
