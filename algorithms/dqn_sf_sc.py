@@ -636,10 +636,10 @@ if __name__ == "__main__":
         sizes = [f"obs {args.obs_size}x{args.obs_size}", f"feature {args.feature_dim}, hidden {args.hidden_dim}",
                  f"batch {args.batch_size}"]
         sizes.append(f"K {args.num_consolidation_variables} ({args.chain} chain)")
-        resumed = f"; resumed at step {checkpoint['loop']['global_step']}" if checkpoint else ""
         print(f"{args.exp_name}: {args.env_id}, drift {args.drift} ({args.severity}), seed {args.seed}, "
               f"device {device}, {', '.join(sizes)}, {args.total_timesteps} steps; run folder {run_dir}"
-              f"{resumed}", file=sys.stderr, flush=True)
+              + (f"; resumed at step {checkpoint['loop']['global_step']}" if checkpoint else ""),
+              file=sys.stderr, flush=True)
         if device.type == "cpu" and args.obs_size * args.batch_size >= 84 * 32:  # the paper's sizes
             x, tic = torch.zeros((args.batch_size, *obs_shape), dtype=torch.uint8), time.time()
             for _ in range(3):

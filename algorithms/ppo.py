@@ -512,10 +512,11 @@ if __name__ == "__main__":
 
         sizes = [f"hidden {args.hidden_dim}", f"{args.num_envs} envs x {args.num_steps} steps",
                  f"minibatch {minibatch_size}"]
-        resumed = f"; resumed at step {checkpoint['loop']['global_step']}" if checkpoint else ""
         print(f"{args.exp_name}: {args.env_id}, drift {args.drift} ({args.severity}), seed {args.seed}, "
               f"device {device}, {', '.join(sizes)}, {final_step} samples ({num_iterations} iterations); "
-              f"run folder {run_dir}{resumed}", file=sys.stderr, flush=True)
+              f"run folder {run_dir}"
+              + (f"; resumed at step {checkpoint['loop']['global_step']}" if checkpoint else ""),
+              file=sys.stderr, flush=True)
 
         raw_obs = np.zeros((args.num_envs, obs_dim), np.float32)  # the obs each env is at, unnormalised
         episode_returns, episode_lengths = [0.0] * args.num_envs, [0] * args.num_envs

@@ -466,10 +466,10 @@ if __name__ == "__main__":
                 return actor(torch.as_tensor(obs, device=device)[None]).cpu().numpy()[0]
 
         sizes = [f"hidden {args.hidden_dim}", f"batch {args.batch_size}"]
-        resumed = f"; resumed at step {checkpoint['loop']['global_step']}" if checkpoint else ""
         print(f"{args.exp_name}: {args.env_id}, drift {args.drift} ({args.severity}), seed {args.seed}, "
               f"device {device}, {', '.join(sizes)}, {args.total_timesteps} steps; run folder {run_dir}"
-              f"{resumed}", file=sys.stderr, flush=True)
+              + (f"; resumed at step {checkpoint['loop']['global_step']}" if checkpoint else ""),
+              file=sys.stderr, flush=True)
         if device.type == "cpu" and max(args.hidden_dim, args.batch_size) >= 1024:  # the paper's sizes
             x, a, tic = torch.ones(args.batch_size, obs_dim), torch.ones(args.batch_size, act_dim), time.time()
             for _ in range(3):
