@@ -690,7 +690,7 @@ def test_sc_checkpoint_holds_the_chain_of_exactly_the_right_params(uninterrupted
     ("td3", ["--resume", "no/such/run", "--env-id", "cheetah"], "error: --resume continues a run with its own "
                                                                  "arguments; it takes no --env-id"),
     ("td3", ["--drift", "sideways"], "error: invalid choice 'sideways' for argument '--drift'"),  # tyro's choices
-    ("td3_cbp", ["--batch-size", "abc"], "error: --batch-size: invalid literal for int() with base 10: 'abc'"),  # tyro's
+    ("td3_cbp", ["--batch-size", "abc"], "error: --batch-size: invalid literal for int() with base 10: 'abc'"),
     ("td3_plast", ["--no-such-flag"], "error: unrecognized options: --no-such-flag (see --help)"),  # one line
     ("sf_ewc", ["--env-id", "fourrooms"], "error: this script is for the DeepMind Control bodies; four rooms"),
     ("ppo", ["--total-timesteps", "1e6", "--learning-rate", "0"], "error: --learning-rate must be > 0"),  # 1e6: ok
