@@ -94,19 +94,30 @@ def expand(grid):
 
 
 def load_grid(path):
-    """The runs of a TOML grid: top-level keys are defaults for each [[grid]] block (or the only block)."""
+    """The runs of a TOML grid: top-level keys are defaults for each [[grid]] block (or the only block). Blocks run
+    in file order; blocks with the same `group` run together, seed by seed (every cell's first seed before any
+    cell's second), at the place of the group's first block: a sweep stopped part way through a group leaves its
+    cells with the same seeds."""
     data = tomllib.loads(Path(path).read_text())
     blocks = data.get("grid") or [{}]
     defaults = {k: v for k, v in data.items() if k in GRID_KEYS}
-    runs = []
+    chunks, groups = [], {}
     for block in blocks:
-        unknown = set(block) - set(GRID_KEYS) - {"name"}
+        unknown = set(block) - set(GRID_KEYS) - {"name", "group"}
         if unknown:
             raise ValueError(f"{path}: unknown grid keys {sorted(unknown)}")
         merged = {**defaults, **block}
         merged["flag_sets"] = parse_flag_sets(merged.get("flag_sets") or {"default": []})
-        runs += expand(merged)
-    return dedupe(runs)
+        runs = expand(merged)
+        if "group" not in block:
+            chunks.append(runs)
+        elif block["group"] in groups:
+            groups[block["group"]] += runs
+        else:
+            chunks.append(groups.setdefault(block["group"], runs))
+    grouped = [id(g) for g in groups.values()]
+    return dedupe([run for chunk in chunks
+                   for run in (sorted(chunk, key=lambda r: r.seed) if id(chunk) in grouped else chunk)])
 
 
 def dedupe(runs):
