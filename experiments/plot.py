@@ -8,7 +8,7 @@ script, with its flag-set name when that is not the grid's default. For each exp
     curves_{exp}.png      evaluation return over env steps: mean and 95 % bootstrap CI over seeds
     auc_{exp}.png         area under the evaluation-return curve per method (mean, 95 % CI)
     steps_{exp}.png       four rooms: env steps to a good policy in each task segment (mean, 95 % CI)
-    k_sweep_{exp}.png     AUC against K, the number of consolidation variables (SF = K 0)
+    k_sweep_{exp}.png     AUC against K, the number of consolidation variables (SF = K 0), a line per chain
     attention_{exp}.png   cross-attention probability of each variable u_k over training (TB attention/u{k})
     capacity_{exp}.png    AUC against the number of parameters (runs saved with --save-model)
     samples_{exp}.png     where PPO ran: env samples used in training per method (summary global_step)
@@ -365,23 +365,32 @@ def make_figures(runs, out):
                 save(fig, out / f"steps_{name}.png")
                 figures[f"steps_{name}.png"] = data
 
-        k_runs = defaultdict(list)
+        sf_runs, by_chain = [], defaultdict(lambda: defaultdict(list))  # K = 0 is SF, shared by every chain
         for rs in methods.values():
             for r in rs:
                 k = consolidation_k(r)
-                if k is not None:
-                    k_runs[k].append(r)
-        if len([k for k in k_runs if k]) >= 1 and len(k_runs) >= 2:
-            data = {str(k): v for k, v in per_method({k: k_runs[k] for k in sorted(k_runs)},
-                                                     lambda r: r["summary"].get("auc")).items()}
-            fig, ax = plt.subplots(figsize=(5, 4))
-            ks = [int(k) for k in data]
-            ax.errorbar(ks, [d["mean"] for d in data.values()],
-                        yerr=[[d["mean"] - d["low"] for d in data.values()],
-                              [d["high"] - d["mean"] for d in data.values()]], marker="o", capsize=3)
-            ax.set_xticks(ks)
+                if k == 0:
+                    sf_runs.append(r)
+                elif k is not None:  # a run saved before --chain existed ran the paper chain
+                    by_chain[r["args"].get("chain", "paper")][k].append(r)
+        chains = sorted(by_chain, key=lambda c: -sum(map(len, by_chain[c].values())))  # the most runs first
+        if chains and len(by_chain[chains[0]]) + bool(sf_runs) >= 2:
+            data, fig = {}, plt.subplots(figsize=(5, 4))[0]
+            for i, chain in enumerate(chains):
+                points = per_method({k: v for k, v in [(0, sf_runs)] + sorted(by_chain[chain].items()) if v},
+                                    lambda r: r["summary"].get("auc"))
+                ks = list(points)
+                fig.axes[0].errorbar(ks, [d["mean"] for d in points.values()],
+                                     yerr=[[d["mean"] - d["low"] for d in points.values()],
+                                           [d["high"] - d["mean"] for d in points.values()]], marker="o",
+                                     capsize=3, label=f"{chain} chain")
+                data.update({f"{k}" if i == 0 else f"{k} ({chain} chain)": d for k, d in points.items()
+                             if i == 0 or k})
+            ax = fig.axes[0]
+            ax.set_xticks(sorted({int(k.split()[0]) for k in data}))
             ax.set_xlabel("K, consolidation variables (0: SF); mean, 95 % bootstrap CI")
             ax.set_ylabel("AUC of the evaluation return")
+            ax.legend(fontsize=7)
             ax.set_title(title(key))
             save(fig, out / f"k_sweep_{name}.png")
             figures[f"k_sweep_{name}.png"] = data

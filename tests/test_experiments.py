@@ -238,23 +238,78 @@ def test_every_paper_grid_loads():
         assert sweep.load_grid(path), path
 
 
-def test_reproduction_pilot_is_the_grid_at_another_seed():
-    """docs/reproduction.md: 14 cells x seeds 2-4, and the pilot the same cells at seed 1, the same flags."""
-    grid, pilot = (sweep.load_grid(ROOT / "experiments" / "reproduction" / f"{name}.toml")
-                   for name in ("reproduction", "reproduction_pilot"))
-    assert len(grid) == 42 and len(pilot) == 14 and {r.seed for r in grid} == {2, 3, 4}
-    cells = {(r.script, r.severity, r.flag_set, tuple(r.flags)) for r in grid}
-    assert cells == {(r.script, r.severity, r.flag_set, tuple(r.flags)) for r in pilot} and len(cells) == 14
-    assert {r.seed for r in pilot} == {1} and all(sweep.env_steps(r) == 100_000 for r in grid + pilot)
+def test_blocks_of_one_group_run_seed_by_seed(tmp_path):
+    """Blocks with the same group run together, every cell's first seed before any cell's second, where the group's
+    first block stands; other blocks keep file order, seeds innermost."""
+    (tmp_path / "g.toml").write_text("""env_ids = ["cheetah"]
+seeds = [2, 3]
+[[grid]]
+scripts = ["td3"]
+group = "g"
+[[grid]]
+scripts = ["sf"]
+seeds = [1]
+[[grid]]
+scripts = ["sf_ewc", "sf_sc"]
+group = "g"
+""")
+    order = [(r.script, r.seed) for r in sweep.load_grid(tmp_path / "g.toml")]
+    assert order == [("td3", 2), ("sf_ewc", 2), ("sf_sc", 2), ("td3", 3), ("sf_ewc", 3), ("sf_sc", 3), ("sf", 1)]
+    (tmp_path / "g.toml").write_text((tmp_path / "g.toml").read_text().replace('group = "g"\n', "", 1))
+    order = [(r.script, r.seed) for r in sweep.load_grid(tmp_path / "g.toml")]
+    assert order[:2] == [("td3", 2), ("td3", 3)] and order[2] == ("sf", 1)
+
+
+def reproduction_cell(run):
+    """(script, severity, K, chain) of a grid run, from its flags (the scripts' defaults: K 9, the authors' chain)."""
+    if "_sc" not in run.script:
+        return (run.script, run.severity, None, None)
+    return (run.script, run.severity, int(sweep.flag_value(run.flags, "num-consolidation-variables", 9)),
+            sweep.flag_value(run.flags, "chain", "authors"))
+
+
+def test_reproduction_grid_pilot_first_then_blocks_in_priority_order():
+    """docs/reproduction.md: each cell's pilot is seed 1 at 50,000 steps with the grid's flags otherwise; the blocks
+    run pilot, the four never-cut cells, the rest of (a), (b), (d), then xattn, paper chain, mild; seed by seed."""
+    runs = sweep.load_grid(ROOT / "experiments" / "reproduction" / "reproduction.toml")
+    pilot, grid = [r for r in runs if r.seed == 1], [r for r in runs if r.seed != 1]
+    assert len(runs) == 94 and len(pilot) == 16 and len({reproduction_cell(r) for r in grid}) == 16
+
+    def without_steps(run):
+        flags = list(run.flags)
+        i = flags.index("--total-timesteps")
+        return flags[:i] + flags[i + 2:]
+
+    flags = {reproduction_cell(r): without_steps(r) for r in grid}
+    assert all(without_steps(r) == flags[reproduction_cell(r)] for r in pilot + grid)  # the same cells, flags
+    assert {sweep.env_steps(r) for r in pilot} == {50_000} and {sweep.env_steps(r) for r in grid} == {100_000}
+    seeds = {}
+    for r in grid:
+        seeds.setdefault(reproduction_cell(r), []).append(r.seed)
+    assert {c: s for c, s in seeds.items() if c[0] == "sf_sc_xattn"} == {("sf_sc_xattn", "severe", 9, "authors"):
+                                                                        [2, 3, 4]}
+    assert all(s == [2, 3, 4, 5, 6] for c, s in seeds.items() if c[0] != "sf_sc_xattn")
+    core = {("td3", "severe", None, None), ("td3_sc", "severe", 9, "authors"), ("sf", "severe", None, None),
+            ("sf_sc", "severe", 9, "authors")}
+    block = [("pilot" if r.seed == 1 and i < 10 else "core" if reproduction_cell(r) in core
+              else "xattn" if r.script == "sf_sc_xattn" else "paper" if "paper" in r.flag_set
+              else "mild" if r.severity == "mild" else "others") for i, r in enumerate(runs)]
+    assert [b for i, b in enumerate(block) if i == 0 or b != block[i - 1]] == [
+        "pilot", "core", "others", "xattn", "paper", "mild"]  # each block in one stretch, in this order
+    core_seeds = [r.seed for r in runs if block[runs.index(r)] == "core"]
+    assert core_seeds == sorted(core_seeds)  # seed by seed: a stop part way leaves the four with the same seeds
+    assert {r.seed for r in pilot[:10]} == {1} and {reproduction_cell(r) for r in pilot[:10]} == {
+        reproduction_cell(r) for r, b in zip(runs, block) if b in ("core", "others")}
+    probe = sweep.load_grid(ROOT / "experiments" / "reproduction" / "reproduction_probe.toml")
+    assert {(r.script, r.seed) for r in probe} == {("sf", 2), ("sf", 3), ("sf_sc", 2), ("sf_sc", 3)}
+    assert {sweep.env_steps(r) for r in probe} == {400_000} and all(
+        without_steps(r) == flags[reproduction_cell(r)] for r in probe)
 
 
 def test_every_claim_names_cells_of_the_reproduction_grid():
-    def k(run):  # the consolidation scripts' --num-consolidation-variables (default 9)
-        return int(sweep.flag_value(run.flags, "num-consolidation-variables", 9)) if "_sc" in run.script else None
-
-    grid = {(r.script, r.severity, k(r))
-            for r in sweep.load_grid(ROOT / "experiments" / "reproduction" / "reproduction.toml")}
-    assert claims.CELLS <= grid
+    grid = {reproduction_cell(r) for r in sweep.load_grid(ROOT / "experiments" / "reproduction" / "reproduction.toml")}
+    assert claims.CELLS <= grid and claims.SF in grid and ("sf_sc", "severe", 3, "authors") in claims.CELLS
+    assert ("td3_sc", "severe", 9, "paper") in claims.CELLS and ("sf_sc", "mild", 9, "authors") in claims.CELLS
 
 
 def test_claims_t_interval_and_verdicts_by_hand():
@@ -264,16 +319,43 @@ def test_claims_t_interval_and_verdicts_by_hand():
     assert claims.compare((5, 4, 6), (2, 1, 3)) == "held"
     assert claims.compare((2, 1, 3), (5, 4, 6)) == "not held"
     assert claims.compare((3, 2, 4.5), (4, 3, 5)) == "inconclusive"
+    assert claims.paired_verdict((1, 0.1, 2)) == "held" and claims.paired_verdict((-1, -2, -0.1)) == "not held"
+    assert claims.paired_verdict((1, -0.1, 2)) == "inconclusive"
     assert claims.combine(["held", "held"]) == "held" and claims.combine(["held", "inconclusive"]) == "inconclusive"
     assert claims.combine(["held", "not held", "inconclusive"]) == "not held"
     assert claims.combine(["held", "pending"]) == "pending"
 
 
-def claim_run(script, severity, seed, returns, attention=None, env_id="cheetah"):
-    args = dict(num_consolidation_variables=9) if "_sc" in script else {}
+def claim_run(script, severity, seed, returns, attention=None, env_id="cheetah", k=9, chain="authors"):
+    args = dict(num_consolidation_variables=k, chain=chain) if "_sc" in script else {}
     return dict(dir=None, name=f"{script}_{seed}", script=script, severity=severity, flag_set="cpu", seed=seed,
                 env_id=env_id, drift="periodic", args=args, attention=attention,
-                summary=dict(status="ok", eval_returns=returns, auc=1e6 * sum(returns)))
+                summary=dict(status="ok", eval_returns=returns, auc=1e6 * sum(returns),
+                             eval_steps=[5000 * (i + 1) for i in range(len(returns))]))
+
+
+def test_paired_comparison_by_hand_where_the_unpaired_rule_cannot_tell():
+    """Seeds 2-6 move both cells alike (the shared drift path): A - B = 2, 3, 1, 2, 2 per seed, mean 2, s_d =
+    sqrt(0.5), t(0.975, 4) = 2.7764: 2 +- 0.878, held paired; the cells' own intervals overlap (inconclusive)."""
+    level = {2: 10.0, 3: 40.0, 4: 25.0, 5: 55.0, 6: 70.0}
+    diff = {2: 2.0, 3: 3.0, 4: 1.0, 5: 2.0, 6: 2.0}
+    by_cell = {claims.TD3_SC: [claim_run("td3_sc", "severe", s, [level[s] + diff[s]]) for s in level],
+               claims.TD3_EWC: [claim_run("td3_ewc", "severe", s, [level[s]]) for s in level]}
+    c = claims.comparison(by_cell, claims.TD3_SC, ">", claims.TD3_EWC)
+    mean, low, high = c["paired"]
+    assert np.isclose(mean, 2.0) and np.isclose(high - mean, 2.7764 * np.sqrt(0.5) / np.sqrt(5), atol=1e-4)
+    assert c["paired_verdict"] == "held" and c["unpaired_verdict"] == "inconclusive"
+    assert c["diffs"] == diff
+    for run in by_cell[claims.TD3_SC]:  # the same differences the other way: not held, paired only
+        run["summary"]["eval_returns"] = [level[run["seed"]] - diff[run["seed"]]]
+    c = claims.comparison(by_cell, claims.TD3_SC, ">", claims.TD3_EWC)
+    assert c["paired_verdict"] == "not held" and c["unpaired_verdict"] == "inconclusive"
+    by_cell[claims.TD3_SC] = by_cell[claims.TD3_SC][:3] + [claim_run("td3_sc", "severe", 9, [1e6])]  # unpaired seed
+    c = claims.comparison(by_cell, claims.TD3_SC, ">", claims.TD3_EWC)
+    assert sorted(c["diffs"]) == [2, 3, 4] and len(c["a_values"]) == 4  # paired: the seeds both cells ran
+    by_cell[claims.TD3_SC] = by_cell[claims.TD3_SC][:1]
+    c = claims.comparison(by_cell, claims.TD3_SC, ">", claims.TD3_EWC)
+    assert c["paired_verdict"] == "pending" and c["unpaired_verdict"] == "pending"
 
 
 def test_claims_on_hand_made_runs(tmp_path):
@@ -281,35 +363,61 @@ def test_claims_on_hand_made_runs(tmp_path):
     for seed, noise in ((2, -1.0), (3, 0.0), (4, 1.0)):
         for script, base in (("td3_ewc", 50), ("td3_sc", 60), ("td3_cbp", 20), ("td3_plast", 10), ("td3", 62)):
             runs.append(claim_run(script, "severe", seed, [0.0, 2 * (base + noise)]))  # mean: base + noise
+        runs.append(claim_run("td3_sc", "severe", seed, [0.0, 2 * (58 - noise)], chain="paper"))
+        for k, base in ((3, 5), (6, 40), (9, 45)):  # K = 6 and 9 above K = 3, but K = 6 below SF (K = 0)
+            runs.append(claim_run("sf_sc", "severe", seed, [2 * (base + 3 * noise)], k=k))
+        runs.append(claim_run("sf", "severe", seed, [2 * (43 + 3 * noise)]))
         att = {f"u{k}": [[100, 0.2 if k <= 5 else 0.05 + 0.01 * noise], [200, 0.2]] for k in range(2, 10)}
         runs.append(claim_run("sf_sc_xattn", "severe", seed, [0.0, 1.0], att))
         runs.append(claim_run("td3", "severe", seed, [0.0, 0.0], env_id="walker"))  # another experiment
     runs.append(claim_run("td3", "severe", 1, [0.0, 1e6]))  # the pilot's seed: left out
-    runs.append(claim_run("sf_sc", "severe", 2, [0.0, 1.0]))  # one seed: pending
+    runs.append(claim_run("sf_ewc", "severe", 2, [0.0, 1.0]))  # one seed: pending
     exps = claims.experiments(runs, {2, 3, 4})
     assert list(exps) == [("cheetah", "periodic"), ("walker", "periodic")]
     by_cell = exps[("cheetah", "periodic")]
-    rows = claims.claims(by_cell)
-    verdicts = {claim: verdict for claim, _, _, verdict in rows}
-    assert verdicts == {"a": "held", "b": "pending", "c": "pending", "d": "pending", "e": "held"}
-    (_, _, lines, _), = [r for r in rows if r[0] == "b"]
-    assert lines[0].startswith("TD3+SC (severe, K = 9) 60.0 [57.5, 62.5] (n = 3) > TD3+EWC (severe) 50.0 [47.5, 52.5]")
-    assert lines[0].endswith(": held") and "1 and 0 seeds so far" in lines[1]
-    (_, _, lines, _), = [r for r in rows if r[0] == "c"]
-    assert lines[1].endswith(": inconclusive")  # TD3+SC 60 against TD3 62: the intervals overlap
-    assert len(by_cell[("td3", "severe", None)]) == 3
-    (_, _, (line,), _), = [r for r in rows if r[0] == "e"]  # per seed 4 x 0.2 - 4 x (0.125 + 0.005 noise)
-    assert "0.300 [0.250, 0.350] (n = 3) (each seed: 2: 0.320, 3: 0.300, 4: 0.280): held" in line
+    rows = {row["claim"]: row for row in claims.claims(by_cell)}
+    assert {c: row["verdict"] for c, row in rows.items()} == {
+        "a": "held", "b": "pending", "c": "pending", "d": "not held", "e": "held", "chain": "pending"}
+    b = rows["b"]["comparisons"][0]
+    assert b["paired_verdict"] == "held" and b["paired"] == (10.0, 10.0, 10.0) and b["unpaired_verdict"] == "held"
+    assert rows["b"]["comparisons"][1]["paired_verdict"] == "pending"
+    d = [c["paired_verdict"] for c in rows["d"]["comparisons"]]
+    assert d == ["held", "held", "not held", "held"]  # K6 > K3, K9 > K3, K6 > SF, K9 > SF
+    assert [c["unpaired_verdict"] for c in rows["d"]["comparisons"]] == ["held", "held", "inconclusive",
+                                                                          "inconclusive"]
+    chain = rows["chain"]["comparisons"][0]  # authors 60 + noise, paper 58 - noise: 0, 2, 4 (2 +- 4.97)
+    assert chain["diffs"] == {2: 0.0, 3: 2.0, 4: 4.0} and chain["paired_verdict"] == "inconclusive"
+    assert rows["c"]["comparisons"][1]["paired"] == (-2.0, -2.0, -2.0)  # TD3+SC 60 against TD3 62, every seed
+    assert rows["c"]["comparisons"][1]["paired_verdict"] == "not held"
+    e = rows["e"]["attention"]  # per seed 4 x 0.2 - 4 x (0.125 + 0.005 noise)
+    assert {s: round(v, 6) for s, v in e["seeds"].items()} == {2: 0.32, 3: 0.3, 4: 0.28}
+    assert np.allclose(e["interval"], (0.3, 0.25032, 0.34968), atol=1e-4) and rows["e"]["verdict"] == "held"
+    table = claims.markdown(list(rows.values()), by_cell)
+    assert "| (d) | more consolidation variables (6-9) help" in table and "| **not held** | inconclusive |" in table
+    assert "| (b) | TD3+SC (severe, K = 9) > TD3+EWC (severe) | 10.0 [10.0, 10.0] (n = 3) (each seed: 2: +10.0, " in table
+    assert "TD3+SC (severe, K = 9, paper chain)" in table
+    assert "| TD3 (severe) | 62.0 [59.5, 64.5] (n = 3) | 2: 61.0, 3: 62.0, 4: 63.0 |" in table
     export = tmp_path / "runs.json"
     export.write_text(json.dumps(dict(runs=[{k: v for k, v in r.items() if k != "dir"} for r in runs])))
-    assert claims.main([str(export), "--seeds", "2", "3", "4", "--out", str(tmp_path / "claims.md")]) == 0
+    assert claims.main([str(export), "--seeds", "2", "3", "4", "--out", str(tmp_path / "claims.md"),
+                        "--figures", str(tmp_path / "figs")]) == 0
     text = (tmp_path / "claims.md").read_text()
     assert "### cheetah, drift periodic" in text and "### walker, drift periodic" in text and "**held**" in text
+    figs = json.loads((tmp_path / "figs" / "claims.json").read_text())
+    assert {p.name for p in (tmp_path / "figs").glob("*.png")} >= {
+        "claims_paired_cheetah__periodic.png", "claims_curves_cheetah__periodic.png",
+        "claims_attention_cheetah__periodic.png"}
+    paired = figs["claims_paired_cheetah__periodic.png"]
+    assert len(paired) == 4 + 2 + 3 + 4 + 2 and paired[0]["claim"] == "a" and paired[0]["verdict"] == "held"
     export.write_text(json.dumps(dict(runs=[claim_run("dqn", "severe", 2, [0.0], env_id="fourrooms")])))
     assert claims.main([str(export)]) == 2 and claims.main([str(tmp_path / "nothing")]) == 2
-    table = claims.markdown(rows, by_cell)
-    assert "| (a) |" in table and "**held**" in table
-    assert "| TD3 (severe) | 62.0 [59.5, 64.5] (n = 3) | 2: 61.0, 3: 62.0, 4: 63.0 |" in table
+
+
+def test_claims_read_runs_saved_before_the_chain_flag_as_the_paper_chain():
+    run = claim_run("sf_sc", "severe", 2, [1.0])
+    del run["args"]["chain"]
+    assert claims.run_cell(run) == ("sf_sc", "severe", 9, "paper")
+    assert claims.run_cell(claim_run("sf", "severe", 2, [1.0])) == claims.SF
 
 
 def test_bad_input_exits_2_before_any_work(tmp_path, capsys):

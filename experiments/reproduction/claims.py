@@ -223,8 +223,7 @@ def markdown(rows, by_cell):
 
 def short(cell):
     script, severity, k, chain = cell
-    extra = ("" if k is None or (k == 9 and chain == AUTHORS) else f" K{k}") + ("" if chain in (None, AUTHORS)
-                                                                               else f" {chain}")
+    extra = ("" if k in (None, 9) else f" K{k}") + ("" if chain in (None, AUTHORS) else f", {chain} chain")
     return NAMES.get(script, script) + extra + ("" if severity == SEVERE else f" ({severity})")
 
 
@@ -251,8 +250,8 @@ def make_figures(rows, by_cell, out, name):
     ax.axvline(0, color="k", linewidth=0.8)
     ax.set_yticks(range(len(comps)), [f"({claim}) {short(c['a'])} {c['op']} {short(c['b'])}"
                                       for claim, c in reversed(comps)], fontsize=7)
-    ax.set_xlabel("A - B: mean evaluation return over the run, per seed (dots); mean and 95 % t interval "
-                  "(green: above 0, red: below)", fontsize=7)
+    ax.set_xlabel("A - B, mean evaluation return over the run: per seed (dots),\nmean and 95 % t interval "
+                  "(green: above 0, red: below 0, blue: neither)", fontsize=7)
     ax.set_title(name.replace("__", ", drift "), fontsize=9)
     plot.save(fig, out / f"claims_paired_{name}.png")
     data[f"claims_paired_{name}.png"] = [dict(claim=claim, a=label(c["a"]), op=c["op"], b=label(c["b"]),
