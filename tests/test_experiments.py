@@ -373,8 +373,8 @@ def test_claims_on_hand_made_runs(tmp_path):
     runs.append(claim_run("td3", "severe", 1, [0.0, 1e6]))  # the pilot's seed: left out
     runs.append(claim_run("sf_ewc", "severe", 2, [0.0, 1.0]))  # one seed: pending
     exps = claims.experiments(runs, {2, 3, 4})
-    assert list(exps) == [("cheetah", "periodic"), ("walker", "periodic")]
-    by_cell = exps[("cheetah", "periodic")]
+    assert list(exps) == [("cheetah", "periodic", None), ("walker", "periodic", None)]
+    by_cell = exps[("cheetah", "periodic", None)]
     rows = {row["claim"]: row for row in claims.claims(by_cell)}
     assert {c: row["verdict"] for c, row in rows.items()} == {
         "a": "held", "b": "pending", "c": "pending", "d": "not held", "e": "held", "chain": "pending"}
@@ -409,6 +409,14 @@ def test_claims_on_hand_made_runs(tmp_path):
         "claims_attention_cheetah__periodic.png"}
     paired = figs["claims_paired_cheetah__periodic.png"]
     assert len(paired) == 4 + 2 + 3 + 4 + 2 and paired[0]["claim"] == "a" and paired[0]["verdict"] == "held"
+    probe = [claim_run(s, "severe", seed, [5.0 + (s == "sf_sc")]) for s in ("sf", "sf_sc") for seed in (2, 3)]
+    for run in probe:  # a longer run of the same cells and seeds: an experiment of its own, not a second seed
+        run["args"]["total_timesteps"] = 400_000
+    exps = claims.experiments(runs + probe, {2, 3, 4})
+    assert list(exps)[:2] == [("cheetah", "periodic", None), ("cheetah", "periodic", 400_000)]
+    assert len(exps[("cheetah", "periodic", None)][claims.SF]) == 3
+    (d,) = [row for row in claims.claims(exps[("cheetah", "periodic", 400_000)]) if row["claim"] == "d"]
+    assert d["comparisons"][3]["diffs"] == {2: 1.0, 3: 1.0}  # K = 9 > SF at 400,000 steps: the probe's own pairs
     export.write_text(json.dumps(dict(runs=[claim_run("dqn", "severe", 2, [0.0], env_id="fourrooms")])))
     assert claims.main([str(export)]) == 2 and claims.main([str(tmp_path / "nothing")]) == 2
 

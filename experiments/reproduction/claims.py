@@ -6,7 +6,8 @@
     python experiments/reproduction/claims.py /scratch/$USER/paper       # paper scale: one table per body, drift
 
 A cell is a script at one severity and, for the consolidation scripts, one K (--num-consolidation-variables) and
-one chain (--chain), in one (env id, drift): so the same claims read the reduced grid here and the paper's grids.
+one chain (--chain), in one (env id, drift, env steps a run): so the same claims read the reduced grid here and the
+paper's grids, and a pilot or a length probe in the same runs folder is a table of its own.
 
 The measure of a run is its evaluation return averaged over the run's evaluations (the paper's "average return";
 the AUC over equally spaced evaluations orders runs the same way). A seed drives the same drift path in every
@@ -122,12 +123,14 @@ def run_cell(run):
 
 
 def experiments(runs, seeds):
-    """{(env id, drift): {cell: [finished runs at these seeds]}}."""
+    """{(env id, drift, env steps a run): {cell: [finished runs at these seeds]}}: runs of other lengths (a pilot, a
+    length probe) are experiments of their own."""
     out = {}
     for run in runs:
         if run["summary"].get("status") == "ok" and (not seeds or run["seed"] in seeds):
-            out.setdefault((run["env_id"], run["drift"]), {}).setdefault(run_cell(run), []).append(run)
-    return dict(sorted(out.items()))
+            key = (run["env_id"], run["drift"], run["args"].get("total_timesteps"))
+            out.setdefault(key, {}).setdefault(run_cell(run), []).append(run)
+    return dict(sorted(out.items(), key=lambda kv: (kv[0][:2], kv[0][2] or 0)))
 
 
 def label(cell):
@@ -252,7 +255,7 @@ def make_figures(rows, by_cell, out, name):
                                       for claim, c in reversed(comps)], fontsize=7)
     ax.set_xlabel("A - B, mean evaluation return over the run: per seed (dots),\nmean and 95 % t interval "
                   "(green: above 0, red: below 0, blue: neither)", fontsize=7)
-    ax.set_title(name.replace("__", ", drift "), fontsize=9)
+    ax.set_title(", ".join(name.split("__")), fontsize=9)
     plot.save(fig, out / f"claims_paired_{name}.png")
     data[f"claims_paired_{name}.png"] = [dict(claim=claim, a=label(c["a"]), op=c["op"], b=label(c["b"]),
                                               diffs=c["diffs"], interval=c["paired"], verdict=c["paired_verdict"])
@@ -314,11 +317,13 @@ def main(argv=None):
         print(f"error: no finished run of a claim's cell under {args.runs}", file=sys.stderr)
         return 2
     texts, numbers = [], {}
-    for (env_id, drift), by_cell in exps.items():
+    for (env_id, drift, steps), by_cell in exps.items():
         rows = claims(by_cell)
-        texts.append(f"### {env_id}, drift {drift}\n\n{markdown(rows, by_cell)}")
+        length = "" if len({key[2] for key in exps}) == 1 or steps is None else f", {steps:,} env steps a run"
+        texts.append(f"### {env_id}, drift {drift}{length}\n\n{markdown(rows, by_cell)}")
         if args.figures:
-            numbers.update(make_figures(rows, by_cell, Path(args.figures), f"{env_id}__{drift}"))
+            name = f"{env_id}__{drift}" + ("" if not length else f"__{steps}")
+            numbers.update(make_figures(rows, by_cell, Path(args.figures), name))
     text = "\n".join(texts)
     if args.figures:
         (Path(args.figures) / "claims.json").write_text(json.dumps(numbers, indent=1, default=str))
