@@ -394,7 +394,8 @@ def test_claims_on_hand_made_runs(tmp_path):
     assert np.allclose(e["interval"], (0.3, 0.25032, 0.34968), atol=1e-4) and rows["e"]["verdict"] == "held"
     table = claims.markdown(list(rows.values()), by_cell)
     assert "| (d) | more consolidation variables (6-9) help" in table and "| **not held** | inconclusive |" in table
-    assert "| (b) | TD3+SC (severe, K = 9) > TD3+EWC (severe) | 10.0 [10.0, 10.0] (n = 3) (each seed: 2: +10.0, " in table
+    assert ("| (b) | TD3+SC (severe, K = 9) > TD3+EWC (severe) | 10.0 [10.0, 10.0] (n = 3) (each seed: 2: +10.0, "
+            in table)
     assert "TD3+SC (severe, K = 9, paper chain)" in table
     assert "| TD3 (severe) | 62.0 [59.5, 64.5] (n = 3) | 2: 61.0, 3: 62.0, 4: 63.0 |" in table
     export = tmp_path / "runs.json"
