@@ -203,6 +203,11 @@ def consolidation_k(run):
     return 0 if run["script"] in SF_SCRIPTS else None
 
 
+def consolidation_chain(run):
+    """A consolidation run's chain (--chain); one saved before the flag existed ran the paper chain."""
+    return run["args"].get("chain", "paper")
+
+
 def param_count(run):
     """The number of parameters in the run's saved model ({exp_name}.pt, --save-model), or None."""
     path = run["dir"] and run["dir"] / f"{run['args'].get('exp_name')}.pt"
@@ -371,22 +376,21 @@ def make_figures(runs, out):
                 k = consolidation_k(r)
                 if k == 0:
                     sf_runs.append(r)
-                elif k is not None:  # a run saved before --chain existed ran the paper chain
-                    by_chain[r["args"].get("chain", "paper")][k].append(r)
+                elif k is not None:
+                    by_chain[consolidation_chain(r)][k].append(r)
         chains = sorted(by_chain, key=lambda c: -sum(map(len, by_chain[c].values())))  # the most runs first
         if chains and len(by_chain[chains[0]]) + bool(sf_runs) >= 2:
-            data, fig = {}, plt.subplots(figsize=(5, 4))[0]
+            data, (fig, ax) = {}, plt.subplots(figsize=(5, 4))
             for i, chain in enumerate(chains):
                 points = per_method({k: v for k, v in [(0, sf_runs)] + sorted(by_chain[chain].items()) if v},
                                     lambda r: r["summary"].get("auc"))
                 ks = list(points)
-                fig.axes[0].errorbar(ks, [d["mean"] for d in points.values()],
+                ax.errorbar(ks, [d["mean"] for d in points.values()],
                                      yerr=[[d["mean"] - d["low"] for d in points.values()],
                                            [d["high"] - d["mean"] for d in points.values()]], marker="o",
                                      capsize=3, label=f"{chain} chain")
                 data.update({f"{k}" if i == 0 else f"{k} ({chain} chain)": d for k, d in points.items()
                              if i == 0 or k})
-            ax = fig.axes[0]
             ax.set_xticks(sorted({int(k.split()[0]) for k in data}))
             ax.set_xlabel("K, consolidation variables (0: SF); mean, 95 % bootstrap CI")
             ax.set_ylabel("AUC of the evaluation return")

@@ -115,9 +115,9 @@ def load_grid(path):
             groups[block["group"]] += runs
         else:
             chunks.append(groups.setdefault(block["group"], runs))
-    grouped = [id(g) for g in groups.values()]
-    return dedupe([run for chunk in chunks
-                   for run in (sorted(chunk, key=lambda r: r.seed) if id(chunk) in grouped else chunk)])
+    for runs in groups.values():  # in place: the chunk in `chunks` is the same list
+        runs.sort(key=lambda r: r.seed)  # stable: within a seed, the cells keep their file order
+    return dedupe([run for chunk in chunks for run in chunk])
 
 
 def dedupe(runs):

@@ -116,10 +116,9 @@ def fast_minus_slow(run):
 
 
 def run_cell(run):
-    """A run's cell; a consolidation run saved before --chain existed ran the paper chain."""
-    args = run["args"]
-    k = args.get("num_consolidation_variables")
-    return (run["script"], run["severity"], k, None if k is None else args.get("chain", PAPER))
+    """A run's cell (plot.consolidation_chain: a run saved before --chain existed ran the paper chain)."""
+    k = run["args"].get("num_consolidation_variables")
+    return (run["script"], run["severity"], k, None if k is None else plot.consolidation_chain(run))
 
 
 def experiments(runs, seeds):
