@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 import torch
 
-from util import ROOT, user_env
+from util import FAKE_SCRIPT_ARGS, ROOT, user_env
 
 sys.path.insert(0, str(ROOT / "experiments"))
 import plot  # noqa: E402
@@ -653,14 +653,7 @@ def test_an_export_holds_no_paths_and_gives_the_same_figures_as_the_run_folders(
 
 
 # Subprocess sweeps -----------------------------------------------------------------------------------------------
-FAKE = '''import argparse, json, os, signal, sys, time
-from pathlib import Path
-p = argparse.ArgumentParser()
-for name in ("--env-id", "--drift", "--severity", "--exp-name", "--runs-dir", "--resume"):
-    p.add_argument(name)
-p.add_argument("--seed", type=int)
-p.add_argument("--total-timesteps", type=int, default=100)
-a = p.parse_args()
+FAKE = FAKE_SCRIPT_ARGS + '''a = p.parse_args()
 with open(os.environ["FAKE_LOG"], "a") as f:
     f.write(json.dumps([Path(__file__).stem] + sys.argv[1:]) + "\\n")
 if a.resume:

@@ -16,7 +16,7 @@ from pathlib import Path
 
 import pytest
 
-from util import ROOT, user_env
+from util import FAKE_SCRIPT_ARGS, ROOT, user_env
 
 sys.path.insert(0, str(ROOT / "experiments"))
 import sweep  # noqa: E402
@@ -26,14 +26,7 @@ LOCAL_SH = ROOT / "experiments" / "slurm" / "local.sh"
 # A script with the sweep's flags: STEP_S seconds a step, an episode every 5 steps, a periodic checkpoint every 20;
 # Ctrl-C: a checkpoint and an interrupted summary at the episode's end, exit 130. Each attempt appends its first
 # step to FAKE_LOG when it starts and its last when it ends (an attempt with no end was killed).
-STEPPER = '''import argparse, json, os, signal, sys, time
-from pathlib import Path
-p = argparse.ArgumentParser()
-for name in ("--env-id", "--drift", "--severity", "--exp-name", "--runs-dir", "--resume"):
-    p.add_argument(name)
-p.add_argument("--seed", type=int)
-p.add_argument("--total-timesteps", type=int, default=40)
-p.add_argument("--no-progress", action="store_true")
+STEPPER = FAKE_SCRIPT_ARGS + '''p.add_argument("--no-progress", action="store_true")
 a = p.parse_args()
 stop = []
 signal.signal(signal.SIGINT, lambda *_: stop.append(1))
@@ -195,6 +188,7 @@ def test_a_refused_sbatch_is_one_line_and_leaves_nothing(stepper, tmp_path):
     bin_dir.mkdir()
     (bin_dir / "sbatch").write_text(FAIL_SBATCH)
     (bin_dir / "sinfo").write_text("#!/bin/sh\nexit 1\n")  # the request cannot be checked before
+    (bin_dir / "squeue").write_text("#!/bin/sh\n")  # an empty queue (not this machine's squeue, if it has one)
     for f in bin_dir.iterdir():
         f.chmod(0o755)
     runs_dir = tmp_path / "runs"

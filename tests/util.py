@@ -8,6 +8,17 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
 
+# the opening of the stand-in scripts that tests/test_experiments.py and tests/test_slurm.py sweep: the flags that
+# experiments/sweep.py passes a script (the rest of each stand-in follows)
+FAKE_SCRIPT_ARGS = '''import argparse, json, os, signal, sys, time
+from pathlib import Path
+p = argparse.ArgumentParser()
+for name in ("--env-id", "--drift", "--severity", "--exp-name", "--runs-dir", "--resume"):
+    p.add_argument(name)
+p.add_argument("--seed", type=int)
+p.add_argument("--total-timesteps", type=int, default=100)
+'''
+
 
 def load_script(name):
     """Import algorithms/<name>.py as a module (no side effects: its main loop is under __main__)."""
