@@ -4,8 +4,8 @@ The ContinualBackprop class (the same code in both scripts) is checked in-proces
 computations: the running contribution utility, which units may be replaced (only mature ones, by bias-corrected
 utility), the fractional accumulator, and what a replacement does (output unchanged, the unit's Adam moments
 reset, nothing else touched). The `slow` tests run both scripts as a user runs them at tiny sizes, with a small
-maturity and a large replacement rate so that units are replaced within a few hundred updates, and resume a
-killed td3_cbp.py run from its checkpoint to the numbers of the uninterrupted one.
+maturity and a large replacement rate so that units are replaced within a few hundred updates. A resume from a
+checkpoint taken after replacements: tests/test_roundtrip.py (both scripts, in-process).
 """
 import copy
 import dataclasses
@@ -19,7 +19,7 @@ from test_continuous import BASE_TAGS, TINY
 from test_continuous import SUMMARY_KEYS as BODIES_SUMMARY_KEYS
 from test_fourrooms_agents import SUMMARY_KEYS as FOURROOMS_SUMMARY_KEYS
 from test_fourrooms_agents import expected_tags, flags, side_by_side
-from util import assert_same_run, load_script, run_dirs, run_script, scalars, start_script, summary, wait_for
+from util import load_script, scalars, summary
 
 CBP_TAGS = {"cbp/units_replaced", "cbp/utility_mean"}
 
@@ -309,15 +309,14 @@ def test_state_dict_round_trip_continues_identically(td3_cbp):
 # The scripts, run as a user runs them
 # ---------------------------------------------------------------------------------------------------------------
 CBP_FLAGS = ["--cbp-maturity", "50", "--cbp-replacement-rate", "0.01"]  # replacements from update 51 on
-# 500 updates; evaluations at 1000 and 1500; a checkpoint at 1000 (the first episode end after it)
-TD3_RUN = [*TINY, "--total-timesteps", "1500", "--drift", "ou", "--checkpoint-frequency", "1000", *CBP_FLAGS]
+# 250 updates, the CBP values logged at the 100th and the 200th; an evaluation at the end (1000)
+TD3_RUN = [*TINY, "--total-timesteps", "1000", "--drift", "ou", *CBP_FLAGS]
 DQN_RUN = [*flags(), "--drift", "nonperiodic", "--cbp-maturity", "20", "--cbp-replacement-rate", "0.05"]
 
 
 @pytest.fixture(scope="module")
 def smoke(tmp_path_factory):
-    """td3_cbp.py and dqn_cbp.py once each, side by side, under two drift kinds; the td3 run is also the
-    uninterrupted reference of the resume test."""
+    """td3_cbp.py and dqn_cbp.py once each, side by side, under two drift kinds."""
     root = tmp_path_factory.mktemp("cbp_smoke")
     done = side_by_side({root / "td3_cbp": ("td3_cbp", TD3_RUN), root / "dqn_cbp": ("dqn_cbp", DQN_RUN)})
     return {name: done[root / name] for name in ("td3_cbp", "dqn_cbp")}
@@ -351,25 +350,3 @@ def test_smoke_run(name, smoke):
     assert result["losses"]["cbp/units_replaced"] == replaced[-1]
     assert result["losses"]["cbp/utility_mean"] == pytest.approx(tags["cbp/utility_mean"][-1][1])
     assert not (run / "checkpoint.pt").exists()
-
-
-@pytest.mark.slow
-def test_killed_run_resumes_to_the_same_numbers(smoke, tmp_path):
-    """td3_cbp.py killed (SIGKILL) after a checkpoint taken once units were replaced, resumed: the same eval
-    returns, losses, CBP counts and curves as the uninterrupted run with the same seed (which also makes this the
-    same-seed determinism check: the part before the checkpoint ran twice)."""
-    process = start_script("td3_cbp", TD3_RUN, tmp_path)
-    while not run_dirs(tmp_path):
-        assert process.poll() is None, process.communicate()[0][-3000:]
-    (run,) = run_dirs(tmp_path)
-    wait_for(run / "checkpoint.pt", process)
-    process.kill()
-    process.communicate()
-    assert not (run / "summary.json").exists(), "the run finished before it was killed"
-    saved = torch.load(run / "checkpoint.pt", weights_only=False)
-    assert saved["loop"]["global_step"] < 1500 and saved["cbp"]["units_replaced"] > 0
-    assert len(saved["cbp"]["utility"]) == 3  # the ReLU layer of each Q head and of the actor
-    proc, dirs = run_script("td3_cbp", ["--resume", run], tmp_path / "elsewhere")
-    assert proc.returncode == 0, proc.stderr[-3000:]
-    assert dirs == []
-    assert_same_run(run, smoke["td3_cbp"][2])

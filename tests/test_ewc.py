@@ -4,12 +4,11 @@ The EWC class (the same code in the four scripts) and each script's update funct
 against hand computations: the penalty and its gradient, the Fisher's interval and decay, which parameters are
 penalised, and the whole update (TD loss + penalty, one Adam step, the Fisher taken at the step's parameters)
 on cloned networks. The `slow` tests run the scripts as a user runs them, at tiny sizes, side by side: each
-under another drift kind, one same-seed rerun, and a resume after SIGKILL per family from a checkpoint taken
-after the first Fisher update.
+under another drift kind, and one same-seed rerun. A resume from a checkpoint taken after a Fisher update:
+tests/test_roundtrip.py (the four scripts, in-process).
 """
 import inspect
 import math
-import time
 
 import pytest
 import torch
@@ -18,7 +17,7 @@ from test_continuous import BASE_TAGS, SF_TAGS, TINY, batch, sf_nets, td3_nets
 from test_continuous import SUMMARY_KEYS as BODIES_KEYS
 from test_fourrooms_agents import B, expected_tags, flags, side_by_side, tiny_batch, tiny_q, tiny_sf
 from test_fourrooms_agents import SUMMARY_KEYS as FOURROOMS_KEYS
-from util import assert_same_run, load_script, run_dirs, run_script, scalars, start_script, summary
+from util import assert_same_run, load_script, scalars, summary
 
 SCRIPTS = ("td3_ewc", "sf_ewc", "dqn_ewc", "dqn_sf_ewc")
 EWC_TAGS = {"ewc/penalty", "ewc/fisher_mean"}
@@ -258,8 +257,9 @@ def test_validate_refuses_bad_ewc_flags(name, modules):
 # The scripts, run as a user runs them (tiny sizes, side by side)
 # ---------------------------------------------------------------------------------------------------------------
 DRIFT_OF = {"td3_ewc": "periodic", "sf_ewc": "nonperiodic", "dqn_ewc": "ou", "dqn_sf_ewc": "none"}
-BODIES = [*TINY, "--ewc-interval", "400", "--checkpoint-frequency", "1000"]  # learning after 500: F at 800, 1200, ..
-FOURROOMS = flags(max_episode_steps=50, checkpoint_frequency=100, ewc_interval=100)  # F at 100, 200, 300, 400
+# 350 updates (learning after 500), the losses logged at steps 700, 900, 1100: F at 800 and 1200
+BODIES = [*TINY, "--total-timesteps", "1200", "--ewc-interval", "400"]  # later flags win in tyro
+FOURROOMS = flags(max_episode_steps=50, ewc_interval=100)  # F at 100, 200, 300, 400
 FIRST_FISHER = {"td3_ewc": 800, "sf_ewc": 800, "dqn_ewc": 100, "dqn_sf_ewc": 100}
 
 
@@ -314,26 +314,3 @@ def test_same_seed_same_numbers(smoke):
     """dqn_ewc.py twice with one seed: the same summary numbers and the same curves."""
     assert smoke["again"][0] == 0, smoke["again"][1][-3000:]
     assert_same_run(smoke["again"][2], smoke["dqn_ewc"][2])
-
-
-@pytest.mark.slow
-@pytest.mark.parametrize("name, side", [("td3_ewc", ("qf",)), ("dqn_sf_ewc", ("sf_network",))])
-def test_killed_after_a_fisher_update_resumes_to_the_same_numbers(name, side, smoke, tmp_path):
-    """One script per family killed (SIGKILL) after a checkpoint that holds a Fisher update, resumed: the same
-    numbers and curves as its uninterrupted smoke run; the checkpointed F and anchor cover the named nets only."""
-    process = start_script(name, run_flags(name), tmp_path)
-    deadline = time.time() + 120
-    while not run_dirs(tmp_path) or not (run_dirs(tmp_path)[0] / "checkpoint.pt").exists():
-        assert process.poll() is None and time.time() < deadline, "the run ended before its first checkpoint"
-        time.sleep(0.02)
-    process.kill()
-    process.communicate()
-    (run,) = run_dirs(tmp_path)
-    assert not (run / "summary.json").exists(), "the run finished before it was killed"
-    checkpoint = torch.load(run / "checkpoint.pt", weights_only=False)
-    assert checkpoint["loop"]["global_step"] >= FIRST_FISHER[name] and checkpoint["ewc"]["fisher"].abs().sum() > 0
-    named = sum(t.numel() for net in side for t in checkpoint[net].values())
-    assert checkpoint["ewc"]["fisher"].numel() == checkpoint["ewc"]["anchor"].numel() == named
-    proc, _ = run_script(name, ["--resume", run], tmp_path / "elsewhere")
-    assert proc.returncode == 0, proc.stderr[-3000:]
-    assert_same_run(run, smoke[name][2])

@@ -5,14 +5,13 @@ In-process, on tiny networks: at the injection every output is unchanged (Q of e
 the target networks and the TD targets, the epsilon-greedy action); afterwards theta and theta2' stay bit-identical
 through hand-driven updates while theta1' and the trunk learn, theta1' taking plain Adam steps from a fresh state of
 its own; the trunk's gradient comes through theta1' alone; an injected network's state loads into a freshly injected
-one. The `slow` tests run both scripts as a user runs them, with the injection in the middle of the run, and resume
-td3_plast.py from a checkpoint taken after the injection.
+one. The `slow` tests run both scripts as a user runs them, with the injection in the middle of the run. A resume
+from a checkpoint taken after the injection: tests/test_roundtrip.py (both scripts, in-process).
 """
 import copy
 import inspect
 import math
 import random
-import time
 
 import pytest
 import torch
@@ -22,7 +21,7 @@ from test_continuous import params, td3_nets
 from test_continuous import SUMMARY_KEYS as TD3_SUMMARY_KEYS
 from test_fourrooms_agents import ACTIONS, B, expected_tags, flags, perturbed, side_by_side, tiny_batch, tiny_q
 from test_fourrooms_agents import SUMMARY_KEYS as DQN_SUMMARY_KEYS
-from util import assert_same_run, load_script, run_dirs, run_script, scalars, start_script, summary, wait_for
+from util import load_script, scalars, summary
 
 
 pytestmark = pytest.mark.usefixtures("one_thread")  # tests/conftest.py
@@ -272,8 +271,9 @@ def test_dqn_after_injection_theta_and_theta2_stay_bit_identical_while_theta1_le
 # ---------------------------------------------------------------------------------------------------------------
 # The scripts, run as a user runs them: the injection in the middle of the run
 # ---------------------------------------------------------------------------------------------------------------
-TD3_RUN = [*TINY, "--drift", "nonperiodic", "--injection-fraction", "0.4", "--checkpoint-frequency", "1000"]
-TD3_INJECTION = 800  # 0.4 * 2000; cheetah episodes end at 1000 and 2000: the checkpoint at 1000 is after it
+# 350 updates (learning after 500), the losses logged at steps 700, 900, 1100: the injection between the first two
+TD3_RUN = [*TINY, "--total-timesteps", "1200", "--drift", "nonperiodic", "--injection-fraction", "0.6"]
+TD3_INJECTION = 720  # 0.6 * 1200
 DQN_RUN = flags(train_frequency=1) + ["--drift", "ou"]  # 350 updates: losses logged at steps 150, 250, 350
 DQN_INJECTION = 200  # 10M of 20M at paper scale: the end of the first segment
 
@@ -300,7 +300,7 @@ def test_td3_plast_tiny_run(smoke):
     assert status == 0, output[-3000:]
     assert "Traceback" not in output
     result = summary(run)
-    assert TD3_SUMMARY_KEYS <= set(result) and result["status"] == "ok" and result["global_step"] == 2000
+    assert TD3_SUMMARY_KEYS <= set(result) and result["status"] == "ok" and result["global_step"] == 1200
     for key in ("final_eval_return", "auc", "sps", "wall_time_s"):
         assert math.isfinite(result[key]), key
     assert all(map(math.isfinite, result["eval_returns"] + list(result["losses"].values())))
@@ -328,26 +328,3 @@ def test_dqn_plast_tiny_run(smoke):
     assert all(math.isfinite(v) for values in tags.values() for _, v in values)
     assert set(result["losses"]) == {tag for tag in tags if tag.startswith(("losses/", "plast/"))}
     check_injection_curve(tags, DQN_INJECTION, output, result)
-
-
-@pytest.mark.slow
-def test_td3_plast_resumes_from_a_checkpoint_after_the_injection(smoke, tmp_path):
-    """Killed (SIGKILL) after its checkpoint at step 1000, 200 steps after the injection, td3_plast.py resumes with
-    the injected heads and ends with the uninterrupted run's numbers and curves."""
-    process = start_script("td3_plast", TD3_RUN, tmp_path)
-    while not run_dirs(tmp_path):
-        assert process.poll() is None, process.communicate()[0][-3000:]
-        time.sleep(0.02)
-    (run,) = run_dirs(tmp_path)
-    wait_for(run / "checkpoint.pt", process)
-    process.kill()
-    process.communicate()
-    checkpoint = torch.load(run / "checkpoint.pt", weights_only=False)
-    assert checkpoint["loop"]["global_step"] == 1000 > TD3_INJECTION and checkpoint["loop"]["injected"] is True
-    assert {f"heads.{i}.2.theta{j}.weight" for i in (0, 1) for j in ("", "1", "2")} <= set(checkpoint["qf_target"])
-    assert not any("theta" in k for k in checkpoint["actor"])  # the critics only, the authors' default
-    assert len(checkpoint["q_optimizer"]["param_groups"]) == 3
-    proc, _ = run_script("td3_plast", ["--resume", run], tmp_path)
-    assert proc.returncode == 0, proc.stderr[-3000:]
-    assert "plasticity injection" not in proc.stderr  # built from the checkpoint, not injected again
-    assert_same_run(run, smoke["td3"][2])  # the summary numbers and every curve but SPS

@@ -25,6 +25,8 @@ from util import ROOT
 
 import envs
 
+pytestmark = pytest.mark.slow  # in-process runs of the scripts: seconds each, out of `-m "not slow"`
+
 FOURROOMS = ("dqn", "dqn_sc", "dqn_sf", "dqn_sf_sc", "dqn_ewc", "dqn_sf_ewc", "dqn_cbp", "dqn_plast",
              "dqn_sf_sc_xattn")
 CONTINUOUS = ("td3", "td3_sc", "td3_ewc", "td3_cbp", "td3_plast", "sf", "sf_sc", "sf_ewc", "sf_sc_xattn")
@@ -56,11 +58,32 @@ ROLLOUT = {"obs", "actions", "logprobs", "rewards", "terminated", "truncated", "
            "action", "_"}
 
 
+# each method's own state made non-trivial before the first checkpoint (the defaults come far later): Fisher updates
+# (EWC), replaced units (CBP), the injected heads (P-last), so that a resume that forgot them differs
+METHOD_ARGS = {
+    "td3_ewc": ["--ewc-interval", "200"], "sf_ewc": ["--ewc-interval", "200"],  # F at 800 (learning from 700)
+    "dqn_ewc": ["--ewc-interval", "30"], "dqn_sf_ewc": ["--ewc-interval", "30"],  # F at 30 (learning from 20)
+    "td3_cbp": ["--cbp-maturity", "50", "--cbp-replacement-rate", "0.01"],  # replacements from update 51
+    "dqn_cbp": ["--cbp-maturity", "5", "--cbp-replacement-rate", "0.01"],
+    "td3_plast": ["--injection-fraction", "0.3"], "dqn_plast": ["--injection-fraction", "0.2"],  # steps 900, 40
+}
+METHOD_STATE = {  # what shows it in the checkpoint
+    "ewc": lambda checkpoint: checkpoint["ewc"]["fisher"].abs().sum() > 0,
+    "cbp": lambda checkpoint: checkpoint["cbp"]["units_replaced"] > 0,
+    "plast": lambda checkpoint: checkpoint["loop"]["injected"] is True,
+}
+# the networks whose parameters, in order, the SC scripts' chains consolidate (row u_1 is them exactly)
+CHAIN_OF = {"td3_sc": ("qf",), "sf_sc": ("sf",), "sf_sc_xattn": ("sf",), "dqn_sc": ("q_network",),
+            "dqn_sf_sc": ("sf_network",), "dqn_sf_sc_xattn": ("sf_network",)}
+K = 9  # the scripts' default number of consolidation variables
+LOAD = torch.load  # run() patches torch.load for the run's duration (and the test's)
+
 DRIFT_AHEAD = (10_000, 10_001, 10_077, 12_500)  # steps at which a drift process's path ahead is compared
 
 
 def script_args(name):
-    return FOURROOMS_ARGS if name in FOURROOMS else PPO_ARGS if name == "ppo" else CONTINUOUS_ARGS
+    base = FOURROOMS_ARGS if name in FOURROOMS else PPO_ARGS if name == "ppo" else CONTINUOUS_ARGS
+    return [*base, *METHOD_ARGS.get(name, [])]
 
 
 def rng_state(generator):
@@ -177,17 +200,34 @@ def differences(a, b, where=""):
 
 
 def round_trip(name, tmp_path, monkeypatch):
-    """(fingerprint at the uninterrupted run's resume point, fingerprint of the resumed run there)."""
+    """(fingerprint at the uninterrupted run's resume point, fingerprint of the resumed run there, the run folder)."""
     runs = tmp_path / "runs"
     uninterrupted = run(name, [*script_args(name), "--no-progress", "--runs-dir", str(runs)], monkeypatch, True)
     (run_dir,) = [p for p in runs.iterdir() if p.is_dir()]
     resumed = run(name, ["--resume", str(run_dir), "--no-progress"], monkeypatch, False)
-    return uninterrupted, resumed
+    return uninterrupted, resumed, run_dir
+
+
+def check_chain(checkpoint, nets):
+    """Row 0 of the checkpointed chain is exactly the live parameters of `nets` (not the actor, not w, not the
+    recall's attention), in float64, and the slow rows have moved away from it."""
+    u = checkpoint["consolidation"]["u"]
+    live = torch.cat([p.reshape(-1) for net in nets for k, p in checkpoint[net].items() if not k.startswith("recall.")])
+    assert u.shape == (K, live.numel()) and u.dtype == torch.float64
+    torch.testing.assert_close(u[0], live.double(), rtol=0, atol=0)
+    assert not torch.equal(u[0], u[-1])  # the chain did move
 
 
 @pytest.mark.parametrize("name", SCRIPTS)
 def test_resume_restores_everything_the_loop_keeps(name, tmp_path, monkeypatch, one_thread, capsys):
-    a, b = round_trip(name, tmp_path, monkeypatch)
+    a, b, run_dir = round_trip(name, tmp_path, monkeypatch)
+    checkpoint = LOAD(run_dir / "checkpoint.pt", weights_only=False)  # what run A wrote and B resumed from
+    method = name.rsplit("_", 1)[-1]
+    assert method not in METHOD_STATE or METHOD_STATE[method](checkpoint), f"no {method} state to resume"
+    if name in CHAIN_OF:
+        check_chain(checkpoint, CHAIN_OF[name])
+    if name in ("sf_sc", "sf_sc_xattn"):  # the SF side: the feature-task net and both SF heads
+        assert {k.split(".")[0] for k in checkpoint["sf"]} - {"recall"} == {"feature_task", "heads"}
     for state in (a, b):  # an evaluation episode always starts with a reset: the simulator's last state is stale
         state["eval_env"][1].pop("physics", None)
     if name == "ppo":

@@ -3,21 +3,23 @@
 The recall (paper Appendix N) is checked in-process on tiny networks against a hand computation in which every
 psi_k comes from a network of its own loaded with the row u_k; which parameters the TD loss trains; the gain at 0
 giving the SC script's numbers; the cached fp32 rows following the chain. The `slow` tests run both scripts as a
-user runs them (one drift kind each), and one killed run resumed against its uninterrupted twin.
+user runs them (one drift kind each); their checkpoints' round trips (the attention and its optimizer group
+included): tests/test_roundtrip.py, in-process.
 """
 import copy
 import dataclasses
 import math
-import time
 
 import pytest
 import torch
 import torch.nn.functional as F
 from test_continuous import assert_same, batch, params
 from test_fourrooms_agents import ACTIONS, B, OBS, tiny_batch
-from util import assert_same_run, load_script, run_dirs, run_script, scalars, start_script, summary
+from util import load_script, run_dirs, scalars, start_script, summary
 
 from consolidation import Consolidation
+
+pytestmark = pytest.mark.usefixtures("one_thread")  # tests/conftest.py
 
 K, D = 4, 5  # a short chain; D unlike the SF dimension, so that a mixed-up projection fails
 CONTINUOUS, FOURROOMS = "sf_sc_xattn", "dqn_sf_sc_xattn"
@@ -276,8 +278,7 @@ BODIES = ["--env-id", "cheetah", "--total-timesteps", "800", "--learning-starts"
           "--drift", "periodic"]  # 150 updates: losses logged at 100
 ROOMS = ["--total-timesteps", "160", "--steps-per-task", "80", "--learning-starts", "50", "--train-frequency", "1",
          "--batch-size", "4", "--buffer-size", "500", "--eval-frequency", "100", "--eval-steps", "20",
-         "--obs-size", "8", "--max-episode-steps", "30", "--checkpoint-frequency", "50", "--no-progress",
-         "--drift", "ou"]  # 110 updates; a checkpoint at the first episode end after 50, 100 and 150
+         "--obs-size", "8", "--max-episode-steps", "30", "--no-progress", "--drift", "ou"]  # 110 updates
 SLOW_TAGS = {f"attention/u{k}" for k in range(2, 10)} | {"attention/gain"} | {
     f"consolidation/u{k}_distance" for k in range(2, 10)}
 _RUNS = {}
@@ -316,28 +317,3 @@ def test_smoke_run(name, tmp_path_factory):
     last = [tags[f"attention/u{k}"][-1][1] for k in range(2, 10)]  # update 100: 99 done, u_2..u_4 past their T
     assert min(last[:3]) > 0 and max(last[3:]) == 0 and sum(last) <= 1 + 1e-5
     assert result["args"]["drift"] == ("periodic" if name == CONTINUOUS else "ou")
-
-
-@pytest.mark.slow
-def test_killed_run_resumes_to_the_same_numbers(tmp_path_factory, tmp_path):
-    """dqn_sf_sc_xattn.py killed after its first checkpoint and resumed ends with the uninterrupted run's numbers
-    and curves (attention/u{k} included); the checkpoint holds the attention weights and gain, the target's copy
-    and the optimizer's attention group."""
-    reference = smoke(tmp_path_factory)[FOURROOMS][2]
-    process = start_script(FOURROOMS, ROOMS, tmp_path)
-    start = time.time()
-    while not (run_dirs(tmp_path) and (run_dirs(tmp_path)[0] / "checkpoint.pt").exists()):
-        assert process.poll() is None and time.time() - start < 300, process.communicate()[0][-3000:]
-        time.sleep(0.02)
-    (run,) = run_dirs(tmp_path)
-    process.kill()
-    process.communicate()
-    checkpoint = torch.load(run / "checkpoint.pt", weights_only=False)
-    assert checkpoint["loop"]["global_step"] < 160
-    for net in ("sf_network", "target_network"):
-        assert {"recall.query.weight", "recall.key.weight", "recall.value.weight", "recall.gain"} <= set(
-            checkpoint[net])
-    assert len(checkpoint["optimizer"]["param_groups"]) == 2
-    proc, _ = run_script(FOURROOMS, ["--resume", run], tmp_path / "elsewhere", timeout=600)
-    assert proc.returncode == 0, proc.stderr[-3000:]
-    assert_same_run(run, reference)
