@@ -72,3 +72,16 @@ class Script:
             self.watcher = None
             torch.use_deterministic_algorithms(deterministic)
             signal.signal(signal.SIGINT, sigint)  # the script's Ctrl-C handler would outlive it
+
+
+def until_the_loop(name, argv, monkeypatch):
+    """Run the script's set-up in this process (its arguments, envs, networks, banner and warnings) and stop at
+    the first line of its main loop, before any env step."""
+    script, line = Script(name, monkeypatch), main_loop_first_line(name)
+
+    def watcher(namespace, lineno):
+        if lineno == line:
+            raise Stop
+
+    script.watch(watcher)
+    script.run(argv)

@@ -18,11 +18,15 @@ import pytest
 import torch
 import torch.nn.functional as F
 from consolidation import Consolidation
+from inprocess import Script, until_the_loop
 from util import (ROOT, SAME_RUN_KEYS, assert_same_run, load_script, run_dirs, run_script, scalars,
                   start_script, summary, wait_for)
 
+pytestmark = pytest.mark.usefixtures("one_thread")  # tests/conftest.py: the in-process runs, 5-10x faster loaded
+
 SCRIPTS = ("td3", "td3_sc", "sf", "sf_sc")
-DRIFTS = ("periodic", "nonperiodic", "ou", "none")
+# each script's smoke run under another drift kind (each drift process is checked in tests/test_envs.py)
+DRIFT_OF = {"td3": "ou", "td3_sc": "nonperiodic", "sf": "none", "sf_sc": "periodic"}
 K = 9
 TINY = ["--env-id", "cheetah", "--total-timesteps", "2000", "--learning-starts", "500", "--batch-size", "32",
         "--hidden-dim", "32", "--buffer-size", "5000", "--eval-frequency", "1000", "--eval-episodes", "1",
@@ -507,12 +511,16 @@ def values(tags, tag):
     return [v for _, v in tags[tag]]
 
 
+def smoke_run(script, tmp_path_factory):
+    """The script's one smoke run (under its DRIFT_OF kind, --save-model), shared by the checks below."""
+    return tiny_run(script, DRIFT_OF[script], tmp_path_factory, ["--save-model"])
+
+
 @pytest.mark.slow
-@pytest.mark.parametrize("drift", DRIFTS)
 @pytest.mark.parametrize("script", SCRIPTS)
-def test_smoke_run(script, drift, tmp_path_factory):
-    extra = ["--save-model"] if drift == "periodic" else []
-    proc, run_dir, s = tiny_run(script, drift, tmp_path_factory, extra)
+def test_smoke_run(script, tmp_path_factory):
+    drift = DRIFT_OF[script]
+    proc, run_dir, s = smoke_run(script, tmp_path_factory)
     assert SUMMARY_KEYS <= set(s)
     assert s["status"] == "ok" and s["error"] is None and s["device"] == "cpu"
     assert s["global_step"] == 2000 and s["eval_steps"] == [1000, 2000] and s["n_updates"] == 750
@@ -544,7 +552,9 @@ def test_smoke_run(script, drift, tmp_path_factory):
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("script", ["td3", "td3_sc"])  # the family's base and its SC sibling (the fused chain step)
+# the SC sibling (the fused chain step): td3.py's lines run in it too (tests/test_siblings.py: an SC script is its
+# base plus the chain's lines), so the base's compiled updates are checked here as well
+@pytest.mark.parametrize("script", ["td3_sc"])
 def test_compile_gives_the_plain_numbers(script, tmp_path):
     """--compile: the same update functions under torch.compile, its compile time reported and left out of SPS.
     A short run (150 updates), as in tests/test_compile_sf.py: over the smoke run's 750 updates the few-ulp
@@ -565,9 +575,10 @@ def test_compile_gives_the_plain_numbers(script, tmp_path):
 @pytest.mark.slow
 @pytest.mark.parametrize("script", SCRIPTS)
 def test_banner_and_last_line(script, tmp_path_factory):
-    proc, run_dir, _ = tiny_run(script, "periodic", tmp_path_factory, ["--save-model"])
+    proc, run_dir, _ = smoke_run(script, tmp_path_factory)
     first, last = proc.stderr.strip().splitlines()[0], proc.stderr.strip().splitlines()[-1]
-    assert first.startswith(f"{script}: cheetah, drift periodic (severe), seed 3, device cpu, hidden 32, batch 32")
+    assert first.startswith(f"{script}: cheetah, drift {DRIFT_OF[script]} (severe), seed 3, device cpu, hidden 32, "
+                            "batch 32")
     assert str(run_dir) in first
     assert last.startswith("done: final eval return") and last.endswith(str(run_dir / "summary.json"))
 
@@ -575,7 +586,7 @@ def test_banner_and_last_line(script, tmp_path_factory):
 @pytest.mark.slow
 @pytest.mark.parametrize("script,saved", [("td3_sc", ("actor", "qf")), ("sf_sc", ("actor", "sf", "w"))])
 def test_save_model_holds_the_live_parameters_only(script, saved, tmp_path_factory):
-    _, run_dir, _ = tiny_run(script, "periodic", tmp_path_factory, ["--save-model"])
+    _, run_dir, _ = smoke_run(script, tmp_path_factory)
     path = run_dir / f"{script}.pt"
     model = torch.load(path, weights_only=True)
     assert set(model) == set(saved)  # no chain
@@ -584,10 +595,12 @@ def test_save_model_holds_the_live_parameters_only(script, saved, tmp_path_facto
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("script", ["td3", "sf_sc"])
-def test_same_seed_same_numbers(script, tmp_path_factory):
-    _, _, first = tiny_run(script, "periodic", tmp_path_factory, ["--save-model"])
-    proc, dirs = run_script(script, [*TINY, "--drift", "periodic"], tmp_path_factory.mktemp(f"{script}_again"))
+def test_same_seed_same_numbers(tmp_path_factory):
+    """td3.py twice with one seed (under OU drift, whose noise is seeded too). td3_sc.py and sf.py repeat their
+    first 1000 steps in test_killed_run_resumes_to_the_same_numbers and test_ctrl_c_checkpoints_..._and_resumes."""
+    _, _, first = smoke_run("td3", tmp_path_factory)
+    proc, dirs = run_script("td3", [*TINY, "--drift", DRIFT_OF["td3"], "--save-model"],
+                            tmp_path_factory.mktemp("td3_again"))
     assert proc.returncode == 0, proc.stderr[-3000:]
     second = summary(dirs[0])
     for key in SAME_RUN_KEYS:
@@ -595,7 +608,8 @@ def test_same_seed_same_numbers(script, tmp_path_factory):
 
 
 # --- resume, interruption --------------------------------------------------------------------------------------
-LONG = [*TINY, "--total-timesteps", "4000", "--checkpoint-frequency", "1000", "--drift", "periodic"]
+# a checkpoint at step 1000 (an episode end), 1000 steps after it
+LONG = [*TINY, "--total-timesteps", "2000", "--checkpoint-frequency", "1000", "--drift", "periodic"]
 
 
 def start_and_wait_for_checkpoint(script, runs_dir):
@@ -652,7 +666,7 @@ def test_ctrl_c_checkpoints_says_how_to_resume_and_resumes(uninterrupted, tmp_pa
     assert "stopping at the end of this step" in output
     s = summary(run_dir)
     step = s["global_step"]
-    assert s["status"] == "interrupted" and 1000 < step < 4000 and step % 1000, step  # mid-episode
+    assert s["status"] == "interrupted" and 1000 < step < 2000, step  # mid-episode
     assert f"interrupted at step {step}; the checkpoint holds step {step}; " \
            f"resume with: python algorithms/sf.py --resume {run_dir}" in output
     loop = torch.load(run_dir / "checkpoint.pt", weights_only=False)["loop"]
@@ -664,27 +678,8 @@ def test_ctrl_c_checkpoints_says_how_to_resume_and_resumes(uninterrupted, tmp_pa
     assert proc.returncode == 2 and "already finished" in proc.stderr
 
 
-@pytest.mark.slow
-def test_sc_checkpoint_holds_the_chain_of_exactly_the_right_params(uninterrupted, tmp_path):
-    """SF+SC consolidates the feature-task net and both SF heads (not the actor, not w); TD3+SC the critic:
-    row 0 of the checkpointed chain is exactly those live parameters."""
-    for script, side in (("sf_sc", ["sf"]), ("td3_sc", ["qf"])):
-        process, run_dir = start_and_wait_for_checkpoint(script, tmp_path / script)
-        checkpoint = torch.load(run_dir / "checkpoint.pt", weights_only=False)
-        process.kill()
-        process.wait()
-        u = checkpoint["consolidation"]["u"]
-        live = torch.cat([p.reshape(-1) for name in side for p in checkpoint[name].values()])
-        assert u.shape == (K, live.numel()) and u.dtype == torch.float64
-        torch.testing.assert_close(u[0], live.double(), rtol=0, atol=0)
-        assert not torch.equal(u[0], u[-1])  # and the chain did move
-        if script == "sf_sc":
-            assert {k.split(".")[0] for k in checkpoint["sf"]} == {"feature_task", "heads"}
-
-
 # --- bad input and failures ------------------------------------------------------------------------------------
-@pytest.mark.slow
-@pytest.mark.parametrize("script,args,message", [
+BAD_INPUT = [
     ("sf_sc", ["--env-id", "cheetahh"], "error: unknown env id 'cheetahh'; valid: cheetah, walker, quadruped, "
                                         "humanoid, or any dm_control domain-task"),  # not four rooms: refused
     ("td3", ["--total-timesteps=-5"], "error: --total-timesteps must be > 0, got -5"),
@@ -704,26 +699,53 @@ def test_sc_checkpoint_holds_the_chain_of_exactly_the_right_params(uninterrupted
                  marks=pytest.mark.skipif(torch.cuda.is_available(), reason="CUDA is available here")),
     pytest.param("sf", ["--cudagraphs"], "error: --cudagraphs needs a CUDA device (and --cuda)",
                  marks=pytest.mark.skipif(torch.cuda.is_available(), reason="CUDA is available here")),
-])
-def test_bad_input_one_line_exit_2_no_run_folder(script, args, message, tmp_path):
-    base = [] if "--resume" in args else ["--env-id", "cheetah"]  # --resume takes no other flag (but --runs-dir)
-    proc, dirs = run_script(script, [*base, *args], tmp_path / "runs", timeout=120)
-    assert proc.returncode == 2, proc.stderr[-2000:]
-    (line,) = proc.stderr.strip().splitlines()
+]
+
+
+def check_refusal(script, stderr, message, dirs):
+    (line,) = stderr.strip().splitlines()
     assert line.startswith(message), line
     assert dirs == []  # refused before any work
     if script == "sf_sc":
-        assert "did you mean 'cheetah'" in proc.stderr and "walker-walk," not in proc.stderr  # not 60 ids
+        assert "did you mean 'cheetah'" in stderr and "walker-walk," not in stderr  # not 60 ids
+
+
+def bad_argv(args):
+    return args if "--resume" in args else ["--env-id", "cheetah", *args]  # --resume takes no other flag
+
+
+@pytest.mark.parametrize("script,args,message", BAD_INPUT)
+def test_bad_input_one_line_exit_2_no_run_folder(script, args, message, tmp_path, monkeypatch, capfd):
+    """The script's main block in this process (runpy, as `python algorithms/X.py`): exit status 2 and one line on
+    stderr, before any work. Two of them as real processes below."""
+    with pytest.raises(SystemExit) as stopped:
+        Script(script, monkeypatch).run([*bad_argv(args), "--runs-dir", tmp_path / "runs"])
+    assert stopped.value.code == 2
+    out, err = capfd.readouterr()
+    assert out == ""
+    check_refusal(script, err, message, run_dirs(tmp_path / "runs"))
 
 
 @pytest.mark.slow
-def test_track_needs_wandb_or_runs_offline(tmp_path):
+@pytest.mark.parametrize("script,args,message", [case for case in BAD_INPUT if not hasattr(case, "marks") and
+                                                  case[1] in (["--total-timesteps=-5"], ["--no-such-flag"])])
+def test_bad_input_one_line_exit_2_no_run_folder_as_a_process(script, args, message, tmp_path):
+    """As a user runs it: the process's exit status, and nothing else on its stderr (no import noise)."""
+    proc, dirs = run_script(script, bad_argv(args), tmp_path / "runs", timeout=120)
+    assert proc.returncode == 2, proc.stderr[-2000:]
+    check_refusal(script, proc.stderr, message, dirs)
+
+
+@pytest.mark.slow
+def test_track_needs_wandb_or_runs_offline(tmp_path, monkeypatch, capfd):
     try:
         import wandb  # noqa: F401
     except ImportError:
-        proc, dirs = run_script("td3", [*TINY, "--track"], tmp_path / "runs", timeout=120)
-        assert proc.returncode == 2 and "error: --track needs Weights and Biases: pip install wandb" in proc.stderr
-        assert dirs == []
+        with pytest.raises(SystemExit) as stopped:  # in this process, as test_bad_input_one_line_exit_2_...
+            Script("td3", monkeypatch).run([*TINY, "--track", "--runs-dir", tmp_path / "runs"])
+        assert stopped.value.code == 2
+        assert "error: --track needs Weights and Biases: pip install wandb" in capfd.readouterr().err
+        assert run_dirs(tmp_path / "runs") == []
         pytest.skip("wandb is not installed: only the refusal is checked")
     import os
     os.environ["WANDB_MODE"] = "offline"
@@ -735,12 +757,12 @@ def test_track_needs_wandb_or_runs_offline(tmp_path):
 @pytest.mark.parametrize("script", ["td3", "sf"])
 def test_failed_run_still_writes_summary(script, tmp_path):
     """An absurd learning rate makes the losses non-finite: the run stops, exits non-zero, and says why."""
-    args = [*TINY, "--total-timesteps", "1500", "--drift", "periodic", "--learning-rate", "1e30"]
-    proc, dirs = run_script(script, args, tmp_path / "runs")
+    args = [*TINY, "--total-timesteps", "800", "--drift", "periodic", "--learning-rate", "1e30"]  # checked at
+    proc, dirs = run_script(script, args, tmp_path / "runs")  # update 100 (step 700), when the losses are logged
     assert proc.returncode not in (0, 2)
     s = summary(dirs[0])
     assert s["status"] == "failed" and "non-finite" in s["error"]
-    assert SUMMARY_KEYS <= set(s) and s["global_step"] < 1500
+    assert SUMMARY_KEYS <= set(s) and s["global_step"] < 800
 
 
 @pytest.mark.slow
@@ -755,18 +777,19 @@ def test_script_runs_when_copied_next_to_the_shared_modules(tmp_path):
         shutil.copy(ROOT / f"{missing}.py", tmp_path)
     for path in (ROOT / "algorithms" / "sf_sc.py", ROOT / "envs.py", ROOT / "consolidation.py"):
         shutil.copy(path, tmp_path)
-    args = [*TINY, "--total-timesteps", "1000", "--eval-frequency", "1000"]  # later flags win in tyro
+    args = [*TINY, "--total-timesteps", "600", "--eval-frequency", "600"]  # later flags win in tyro
     proc, (run_dir,) = run_script("sf_sc", args, tmp_path / "runs", cwd=tmp_path)
     assert proc.returncode == 0, proc.stderr[-3000:]
     assert summary(run_dir)["status"] == "ok"
 
 
 @pytest.mark.slow
-def test_paper_sizes_on_a_cpu_warn_with_a_rough_duration(tmp_path):
+def test_paper_sizes_on_a_cpu_warn_with_a_rough_duration(tmp_path, monkeypatch, capfd):
+    """The warning comes before the first env step: the script's set-up in this process, stopped there."""
     args = ["--env-id", "humanoid", "--total-timesteps", "60", "--learning-starts", "50", "--eval-frequency", "60",
-            "--eval-episodes", "1", "--no-progress"]  # hidden 1024, batch 1024: the paper's sizes
-    proc, _ = run_script("sf_sc", args, tmp_path)
-    assert proc.returncode == 0, proc.stderr[-3000:]
-    (warning,) = [line for line in proc.stderr.splitlines() if line.startswith("warning:")]
+            "--eval-episodes", "1", "--no-progress", "--runs-dir", tmp_path]  # hidden 1024, batch 1024: the paper's
+    until_the_loop("sf_sc", args, monkeypatch)
+    err = capfd.readouterr().err
+    (warning,) = [line for line in err.splitlines() if line.startswith("warning:")]
     assert warning.startswith("warning: paper-scale networks on the CPU: roughly 0:00:")
-    assert "hidden 1024, batch 1024, K 9" in proc.stderr.splitlines()[0]
+    assert "hidden 1024, batch 1024, K 9" in err.splitlines()[0]

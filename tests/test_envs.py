@@ -142,7 +142,7 @@ def test_mass_never_compounds_and_changes_only_every_10_episodes(body):
     for episode in range(30):
         if episode:
             _, info = body.reset()
-        for _ in range(400):  # 30 episodes of 400 steps: global step 12,000 spans more than half a period
+        for _ in range(100):  # 30 episodes of 100 steps: three blocks of 10 (scales ~1.0, 1.3, 1.5 at 0, 1000, 2000)
             *_, step_info = body.step(body.action_space.sample())
         assert step_info["drift"] == info["drift"] == body.scale
         scales.append(info["drift"])

@@ -5,7 +5,8 @@ independent reference built from the episode log, across terminal and truncated 
 wrap; each update (the double-Q target, which parameters each loss trains, the order of the gradient step and
 the consolidation step) against a hand computation on tiny networks; the metrics on hand-made evaluation
 histories. The `slow` tests run the scripts as a user runs them (`python algorithms/X.py ...`, no PYTHONPATH)
-at tiny sizes: smoke runs, determinism, resume after SIGKILL and after Ctrl-C, --save-model, bad input.
+at tiny sizes: smoke runs, resume after SIGKILL and after Ctrl-C (each against an uninterrupted run with the same
+seed: determinism too), --save-model, bad input.
 """
 import collections
 import copy
@@ -23,10 +24,13 @@ import pytest
 import torch
 import torch.nn as nn
 import torch.nn.functional as F
+from inprocess import Script, until_the_loop
 from util import assert_same_run, load_script, run_dirs, run_script, scalars, start_script, summary, wait_for
 
 import envs
 from consolidation import Consolidation
+
+pytestmark = pytest.mark.usefixtures("one_thread")  # tests/conftest.py
 
 SCRIPTS = ("dqn", "dqn_sc", "dqn_sf", "dqn_sf_sc")
 K = 9  # default number of consolidation variables
@@ -495,9 +499,10 @@ def flags(**changes):
 
 TINY = flags()  # 175 updates: losses are logged every 100
 # episodes of at most 50 steps, so that checkpoints (at the first episode end after every 100 steps) come often;
-# an evaluation every 100 steps, so that even the first checkpoint comes after one
-RESUMABLE = flags(total_timesteps=600, steps_per_task=300, max_episode_steps=50, checkpoint_frequency=100,
-                  eval_frequency=100, eval_steps=120) + ["--save-model"]
+# an evaluation every 100 steps, so that even the first checkpoint comes after one; 175 updates, the losses logged
+# at the 100th (step 250), after the checkpoints the resume tests resume from
+RESUMABLE = flags(total_timesteps=400, steps_per_task=200, max_episode_steps=50, checkpoint_frequency=100,
+                  eval_frequency=100, eval_steps=50) + ["--save-model"]
 SUMMARY_KEYS = {"status", "error", "final_eval_return", "auc", "sps", "wall_time_s", "global_step", "n_updates",
                 "device", "losses", "physics_errors", "args", "eval_steps", "eval_returns", "eval_lengths",
                 "eval_episodes", "eval_tasks", "steps_to_threshold", "steps_to_threshold_length"}
@@ -543,12 +548,12 @@ def smoke(tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def reference(tmp_path_factory):
-    """Two uninterrupted dqn_sf_sc.py runs of RESUMABLE with one seed, side by side."""
+    """An uninterrupted dqn_sf_sc.py run of RESUMABLE. The resume tests repeat its first part with the same seed
+    in another process and must end with its numbers: that is the same-seed check too."""
     root = tmp_path_factory.mktemp("reference")
-    done = side_by_side({root / run: ("dqn_sf_sc", RESUMABLE) for run in ("a", "b")})
-    for status, output, _ in done.values():
-        assert status == 0, output[-3000:]
-    return [done[root / run][2] for run in ("a", "b")]
+    status, output, run = side_by_side({root / "a": ("dqn_sf_sc", RESUMABLE)})[root / "a"]
+    assert status == 0, output[-3000:]
+    return run
 
 
 def assert_same_numbers(run, other):
@@ -590,12 +595,6 @@ def test_smoke_run(name, smoke):
 
 
 @pytest.mark.slow
-def test_same_seed_same_numbers(reference):
-    """dqn_sf_sc.py twice with one seed: identical summary numbers and identical curves."""
-    assert_same_numbers(*reference)
-
-
-@pytest.mark.slow
 def test_resume_after_sigkill_ends_with_the_same_numbers(reference, tmp_path):
     """A run killed (SIGKILL) after its first checkpoint, resumed with --resume, ends exactly as the uninterrupted
     run: eval returns and lengths, steps to threshold, losses, chain distances, and the TensorBoard curves (what
@@ -609,12 +608,12 @@ def test_resume_after_sigkill_ends_with_the_same_numbers(reference, tmp_path):
     process.communicate()
     assert not (run / "summary.json").exists(), "the run finished before it was killed"
     step = torch.load(run / "checkpoint.pt", weights_only=False)["loop"]["global_step"]
-    assert step < 600
+    assert step < 400
     proc, dirs = run_script("dqn_sf_sc", ["--resume", run], tmp_path / "elsewhere")
     assert proc.returncode == 0, proc.stderr[-3000:]
     assert proc.stderr.splitlines()[0].endswith(f"; run folder {run}; resumed at step {step}")  # the banner
     assert dirs == [] and summary(run)["status"] == "ok"  # the run continues in its own folder
-    assert_same_numbers(run, reference[0])
+    assert_same_numbers(run, reference)
     proc, _ = run_script("dqn_sf_sc", ["--resume", run], tmp_path / "elsewhere")
     assert proc.returncode == 2 and proc.stderr.strip().splitlines() == [
         f"error: --resume {run}: that run has already finished"]
@@ -636,18 +635,18 @@ def test_ctrl_c_checkpoints_and_exits_130_and_the_run_resumes(reference, tmp_pat
     assert output.rstrip().splitlines()[-1] == (f"interrupted at step {step}; the checkpoint holds step {step}; "
                                                 f"resume with: python algorithms/dqn_sf_sc.py --resume {run}")
     result = summary(run)
-    assert result["status"] == "interrupted" and result["global_step"] == step < 600
-    assert len(result["steps_to_threshold"]) == (1 if step <= 300 else 2)
+    assert result["status"] == "interrupted" and result["global_step"] == step < 400
+    assert len(result["steps_to_threshold"]) == (1 if step <= 200 else 2)
     proc, _ = run_script("dqn_sf_sc", ["--resume", run], tmp_path)
     assert proc.returncode == 0, proc.stderr[-3000:]
-    assert_same_numbers(run, reference[0])
+    assert_same_numbers(run, reference)
 
 
 @pytest.mark.slow
 def test_save_model_writes_the_live_parameters_only(dqn_sf, reference):
     """dqn_sf_sc.py --save-model: the SF network's parameters and w, about 4 bytes a live parameter (the chain,
     K times as large, is only in checkpoints)."""
-    path = reference[0] / "dqn_sf_sc.pt"
+    path = reference / "dqn_sf_sc.pt"
     model = torch.load(path, weights_only=True)
     assert set(model) == {"sf_network", "w"}
     live = dqn_sf.SFNetwork((16, 16, 3), 4, 128, 256).state_dict()
@@ -657,26 +656,45 @@ def test_save_model_writes_the_live_parameters_only(dqn_sf, reference):
     assert count * 4 <= path.stat().st_size < count * 4 * 1.02 + 20_000, (path.stat().st_size, count * 4)
 
 
-@pytest.mark.slow
-@pytest.mark.parametrize("extra, message", [
+BAD_INPUT = [
     (["--batch-size", "2000"], "error: --batch-size (2000) must be <= --buffer-size (1000)"),
     (["--obs-size", "0"], "error: --obs-size must be >= 8, got 0"),
     (["--total-timesteps", "4e2", "--learning-starts", "4e2"], "error: --learning-starts (400) must be in "
                                                                 "[n_step (10), --total-timesteps (400))"),  # an int
     pytest.param(["--cudagraphs"], "error: --cudagraphs needs a CUDA device (and --cuda)",
                  marks=pytest.mark.skipif(torch.cuda.is_available(), reason="CUDA is available here")),
-])
-def test_bad_input_is_one_line_and_exit_2(extra, message, tmp_path):
+]
+
+
+def refused_in_process(name, argv, runs_dir, monkeypatch, capfd):
+    """Run the script's main block in this process (runpy, as `python algorithms/X.py`), which must exit with
+    status 2 before any work; returns its stderr."""
+    with pytest.raises(SystemExit) as stopped:
+        Script(name, monkeypatch).run([*argv, "--runs-dir", runs_dir])
+    assert stopped.value.code == 2
+    out, err = capfd.readouterr()
+    assert out == "" and not runs_dir.exists()
+    return err
+
+
+@pytest.mark.parametrize("extra, message", BAD_INPUT)
+def test_bad_input_is_one_line_and_exit_2(extra, message, tmp_path, monkeypatch, capfd):
+    err = refused_in_process("dqn_sf_sc", [*TINY, *extra], tmp_path / "runs", monkeypatch, capfd)
+    assert err.strip().splitlines() == [message], err
+
+
+@pytest.mark.slow
+def test_bad_input_is_one_line_and_exit_2_as_a_process(tmp_path):
+    """As a user runs it: the process's exit status, and nothing else on its stderr (no import noise)."""
+    extra, message = BAD_INPUT[0]
     proc, dirs = run_script("dqn_sf_sc", [*TINY, *extra], tmp_path / "runs")
     assert proc.returncode == 2 and proc.stderr.strip().splitlines() == [message], proc.stderr
     assert dirs == [] and not (tmp_path / "runs").exists()
 
 
-@pytest.mark.slow
-def test_a_choice_outside_the_type_is_refused_by_tyro(tmp_path):
-    proc, dirs = run_script("dqn", ["--drift", "sideways"], tmp_path / "runs")
-    assert proc.returncode == 2 and "Traceback" not in proc.stderr and "sideways" in proc.stderr
-    assert dirs == []
+def test_a_choice_outside_the_type_is_refused_by_tyro(tmp_path, monkeypatch, capfd):
+    err = refused_in_process("dqn", ["--drift", "sideways"], tmp_path / "runs", monkeypatch, capfd)
+    assert "Traceback" not in err and "sideways" in err and len(err.strip().splitlines()) == 1
 
 
 @pytest.mark.slow
@@ -690,9 +708,10 @@ def test_track_logs_to_wandb_offline(tmp_path, monkeypatch):
 
 
 @pytest.mark.slow
-def test_paper_sizes_on_a_cpu_warn_with_a_rough_duration(tmp_path):
-    proc, _ = run_script("dqn", flags(total_timesteps=60, steps_per_task=60, obs_size=84, batch_size=32,
-                                      train_frequency=16, eval_frequency=60, eval_steps=1), tmp_path)
-    assert proc.returncode == 0, proc.stderr[-3000:]
-    (warning,) = [line for line in proc.stderr.splitlines() if line.startswith("warning:")]
+def test_paper_sizes_on_a_cpu_warn_with_a_rough_duration(tmp_path, monkeypatch, capfd):
+    """The warning comes before the first env step: the script's set-up in this process, stopped there."""
+    until_the_loop("dqn", [*flags(total_timesteps=60, steps_per_task=60, obs_size=84, batch_size=32,
+                                  train_frequency=16, eval_frequency=60, eval_steps=1), "--runs-dir", tmp_path],
+                   monkeypatch)
+    (warning,) = [line for line in capfd.readouterr().err.splitlines() if line.startswith("warning:")]
     assert warning.startswith("warning: paper-scale networks on the CPU: roughly 0:00:")

@@ -13,7 +13,7 @@ from util import assert_same_run, load_script, run_script, scalars, summary
 
 import envs
 
-DRIFTS = ("periodic", "nonperiodic", "ou", "none")
+DRIFTS = ("periodic", "ou")  # each drift process itself: tests/test_envs.py; the other two kinds: test_continuous.py
 TINY = ["--env-id", "cheetah", "--num-envs", "2", "--num-steps", "256", "--num-minibatches", "4",
         "--update-epochs", "2", "--hidden-dim", "16", "--total-timesteps", "4608", "--eval-frequency", "3000",
         "--eval-episodes", "1", "--drift-period", "3000", "--episodes-per-change", "1", "--checkpoint-frequency",
@@ -236,10 +236,7 @@ def test_smoke_run(drift, tmp_path_factory):
     assert [v for step, v in tags["drift/value"] if step == 2000] == pytest.approx([scales[0]] * 2)
     assert [v for step, v in tags["drift/value"] if step == 4000] == pytest.approx([scales[1]] * 2)
     assert logged[4608] == pytest.approx(scales[2])
-    if drift == "none":
-        assert set(scales) == {1.0}
-    else:
-        assert len(set(scales)) == 3 and all(0.2 - 1e-6 <= x <= 1.8 + 1e-6 for x in scales)
+    assert len(set(scales)) == 3 and all(0.2 - 1e-6 <= x <= 1.8 + 1e-6 for x in scales)
 
 
 @pytest.mark.slow
