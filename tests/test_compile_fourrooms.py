@@ -1,11 +1,11 @@
-"""--compile in the four-rooms scripts (docs/fourrooms.md, docs/benchmarks.md#compiled-updates): dqn_sf.py and
-dqn_sf_sc.py (its chain step fused) end ok, report their compile time, and log the losses of the same runs without
---compile. Every sibling has the same lines (tests/test_siblings.py)."""
+"""--compile in the four-rooms scripts (docs/fourrooms.md, docs/benchmarks.md#compiled-updates): dqn_sf_sc.py (its
+chain step fused) ends ok, reports its compile time, and logs the losses of the same run without --compile. Every
+sibling has the same lines (tests/test_siblings.py): dqn_sf_sc.py holds every line of dqn_sf.py."""
 import pytest
 from test_fourrooms_agents import flags, side_by_side
 from util import summary
 
-SCRIPTS = ("dqn_sf", "dqn_sf_sc")
+SCRIPTS = ("dqn_sf_sc",)
 # 100 updates (the losses are logged every 100) at a tenth of the learning rates: at the tiny runs' rates these small
 # nets amplify float rounding (compiled and eager differ by ~2e-7 at the first update, as does eager with 1e-7 noise
 # in its targets) to ~15 % in 100 updates; here the compiled runs stay within 2e-5 of the eager ones
