@@ -8,6 +8,8 @@ from inprocess import Script, main_loop_first_line
 from test_roundtrip import FOURROOMS
 from util import ROOT
 
+pytestmark = pytest.mark.slow  # in-process runs of the scripts: seconds each, out of `-m "not slow"`
+
 ARGS = ["--total-timesteps", "90", "--steps-per-task", "90", "--learning-starts", "20", "--train-frequency", "1",
         "--batch-size", "4", "--buffer-size", "200", "--eval-frequency", "90", "--eval-steps", "10", "--obs-size",
         "16", "--max-episode-steps", "25", "--checkpoint-frequency", "0", "--exploration-steps", "40",

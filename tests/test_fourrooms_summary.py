@@ -12,6 +12,8 @@ from util import run_dirs, scalars, summary
 
 import envs
 
+pytestmark = pytest.mark.slow  # in-process runs of the scripts: seconds each, out of `-m "not slow"`
+
 # evaluations every 30 steps, two task segments of 60 steps
 ARGS = ["--total-timesteps", "120", "--steps-per-task", "60", "--learning-starts", "20", "--train-frequency", "4",
         "--batch-size", "4", "--buffer-size", "200", "--eval-frequency", "30", "--eval-steps", "40", "--obs-size",

@@ -10,6 +10,8 @@ from inprocess import Script
 from test_roundtrip import CONTINUOUS_ARGS, FOURROOMS_ARGS
 from util import ROOT
 
+pytestmark = pytest.mark.slow  # in-process runs of the scripts: seconds each, out of `-m "not slow"`
+
 RUNS = {
     "dqn_plast": [*FOURROOMS_ARGS, "--total-timesteps", "200", "--injection-fraction", "0.5"],  # later flags win
     "td3_plast": [*CONTINUOUS_ARGS, "--total-timesteps", "1100", "--injection-fraction", "0.8"],

@@ -18,6 +18,8 @@ import torch.nn as nn
 import torch.nn.functional as F
 from util import load_script
 
+pytestmark = pytest.mark.slow  # hundreds of updates a test: seconds each, out of `-m "not slow"`
+
 
 @pytest.fixture(autouse=True)
 def seeded(one_thread):

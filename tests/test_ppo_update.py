@@ -105,6 +105,7 @@ TINY = ["--env-id", "cheetah", "--num-envs", "1", "--num-steps", "64", "--num-mi
         "--checkpoint-frequency", "0", "--learning-rate", "0.003", "--no-progress", "--runs-dir"]
 
 
+@pytest.mark.slow  # the script in this process
 @pytest.mark.parametrize("anneal", [True, False])
 def test_anneal_lr_steps_with_the_lr_of_its_iteration(anneal, tmp_path, monkeypatch, one_thread):
     """3 iterations of 2 epochs x 2 minibatches, in-process: every Adam step of iteration i (1-based) uses
