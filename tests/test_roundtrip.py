@@ -72,6 +72,26 @@ METHOD_STATE = {  # what shows it in the checkpoint
     "cbp": lambda checkpoint: checkpoint["cbp"]["units_replaced"] > 0,
     "plast": lambda checkpoint: checkpoint["loop"]["injected"] is True,
 }
+
+
+def numel(checkpoint, *nets):
+    return sum(t.numel() for net in nets for t in checkpoint[net].values())
+
+
+RECALL = {"recall.query.weight", "recall.key.weight", "recall.value.weight", "recall.gain"}
+CHECKPOINT_HOLDS = {  # what else a script's checkpoint must hold for its resume (the SIGKILL tests' checks)
+    "td3_ewc": lambda c: c["ewc"]["fisher"].numel() == c["ewc"]["anchor"].numel() == numel(c, "qf"),
+    "sf_ewc": lambda c: c["ewc"]["fisher"].numel() == c["ewc"]["anchor"].numel() == numel(c, "sf"),
+    "dqn_ewc": lambda c: c["ewc"]["fisher"].numel() == c["ewc"]["anchor"].numel() == numel(c, "q_network"),
+    "dqn_sf_ewc": lambda c: c["ewc"]["fisher"].numel() == c["ewc"]["anchor"].numel() == numel(c, "sf_network"),
+    "td3_cbp": lambda c: len(c["cbp"]["utility"]) == 3,  # the ReLU layer of each Q head and of the actor
+    "td3_plast": lambda c: ({f"heads.{i}.2.theta{j}.weight" for i in (0, 1) for j in ("", "1", "2")}
+                            <= set(c["qf_target"]) and not any("theta" in k for k in c["actor"])  # critics only
+                            and len(c["q_optimizer"]["param_groups"]) == 3),  # theta1' of each head: a group
+    "dqn_sf_sc_xattn": lambda c: (RECALL <= set(c["sf_network"]) and RECALL <= set(c["target_network"])
+                                  and len(c["optimizer"]["param_groups"]) == 2),  # the attention's group
+}
+
 # the networks whose parameters, in order, the SC scripts' chains consolidate (row u_1 is them exactly)
 CHAIN_OF = {"td3_sc": ("qf",), "sf_sc": ("sf",), "sf_sc_xattn": ("sf",), "dqn_sc": ("q_network",),
             "dqn_sf_sc": ("sf_network",), "dqn_sf_sc_xattn": ("sf_network",)}
@@ -224,6 +244,7 @@ def test_resume_restores_everything_the_loop_keeps(name, tmp_path, monkeypatch, 
     checkpoint = LOAD(run_dir / "checkpoint.pt", weights_only=False)  # what run A wrote and B resumed from
     method = name.rsplit("_", 1)[-1]
     assert method not in METHOD_STATE or METHOD_STATE[method](checkpoint), f"no {method} state to resume"
+    assert name not in CHECKPOINT_HOLDS or CHECKPOINT_HOLDS[name](checkpoint), f"{name}'s checkpoint"
     if name in CHAIN_OF:
         check_chain(checkpoint, CHAIN_OF[name])
     if name in ("sf_sc", "sf_sc_xattn"):  # the SF side: the feature-task net and both SF heads
