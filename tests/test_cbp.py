@@ -330,7 +330,7 @@ def test_smoke_run(name, smoke):
     status, output, run = smoke[name]
     assert status == 0, output[-3000:]
     assert "Traceback" not in output
-    units = "CBP on 96 units" if name == "td3_cbp" else "CBP on 768 units"  # 32 a ReLU layer; 4 x 32 + 128 + 2 x 256
+    units = "CBP on 96 units" if name == "td3_cbp" else "CBP on 208 units"  # 32 a ReLU layer; 4 x 32 + 16 + 2 x 32
     assert output.splitlines()[0].startswith(f"{name}: ") and units in output.splitlines()[0]
     result = summary(run)
     keys = BODIES_SUMMARY_KEYS if name == "td3_cbp" else FOURROOMS_SUMMARY_KEYS

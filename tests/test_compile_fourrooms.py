@@ -9,7 +9,7 @@ SCRIPTS = ("dqn_sf_sc",)
 # 100 updates (the losses are logged every 100) at a tenth of the learning rates: at the tiny runs' rates these small
 # nets amplify float rounding (compiled and eager differ by ~2e-7 at the first update, as does eager with 1e-7 noise
 # in its targets) to ~15 % in 100 updates; here the compiled runs stay within 2e-5 of the eager ones
-SLOW_LEARNING = flags(total_timesteps=250, learning_rate=1e-5, w_learning_rate=1e-4)
+SLOW_LEARNING = flags(total_timesteps=250, learning_rate=1e-5, w_learning_rate=1e-4, feature_dim=128, hidden_dim=256)
 
 
 @pytest.mark.slow

@@ -491,9 +491,10 @@ def test_sibling_update_functions_gain_only_the_consolidation(dqn, dqn_sf):
 # The scripts, run as a user runs them
 # ----------------------------------------------------------------------------------------------------------
 def flags(**changes):
+    """A tiny run's flags (small networks too: the paper's widths are built in the paper-size test)."""
     options = {"total-timesteps": 400, "steps-per-task": 200, "learning-starts": 50, "train-frequency": 2,
                "batch-size": 8, "buffer-size": 1000, "eval-frequency": 200, "eval-steps": 50, "obs-size": 16,
-               **{key.replace("_", "-"): value for key, value in changes.items()}}
+               "feature-dim": 16, "hidden-dim": 32, **{key.replace("_", "-"): value for key, value in changes.items()}}
     return [item for key, value in options.items() for item in (f"--{key}", str(value))] + ["--no-progress"]
 
 
@@ -595,7 +596,7 @@ def test_smoke_run(name, smoke):
 
 
 @pytest.mark.slow
-def test_resume_after_sigkill_ends_with_the_same_numbers(reference, tmp_path):
+def test_resume_after_sigkill_ends_with_the_same_numbers(reference, tmp_path, monkeypatch, capfd):
     """A run killed (SIGKILL) after its first checkpoint, resumed with --resume, ends exactly as the uninterrupted
     run: eval returns and lengths, steps to threshold, losses, chain distances, and the TensorBoard curves (what
     the killed run logged after its checkpoint is purged)."""
@@ -614,9 +615,9 @@ def test_resume_after_sigkill_ends_with_the_same_numbers(reference, tmp_path):
     assert proc.stderr.splitlines()[0].endswith(f"; run folder {run}; resumed at step {step}")  # the banner
     assert dirs == [] and summary(run)["status"] == "ok"  # the run continues in its own folder
     assert_same_numbers(run, reference)
-    proc, _ = run_script("dqn_sf_sc", ["--resume", run], tmp_path / "elsewhere")
-    assert proc.returncode == 2 and proc.stderr.strip().splitlines() == [
-        f"error: --resume {run}: that run has already finished"]
+    capfd.readouterr()
+    err = refused_in_process("dqn_sf_sc", ["--resume", run], tmp_path / "again", monkeypatch, capfd)
+    assert err.strip().splitlines() == [f"error: --resume {run}: that run has already finished"]
 
 
 @pytest.mark.slow
@@ -649,10 +650,10 @@ def test_save_model_writes_the_live_parameters_only(dqn_sf, reference):
     path = reference / "dqn_sf_sc.pt"
     model = torch.load(path, weights_only=True)
     assert set(model) == {"sf_network", "w"}
-    live = dqn_sf.SFNetwork((16, 16, 3), 4, 128, 256).state_dict()
+    live = dqn_sf.SFNetwork((16, 16, 3), 4, 16, 32).state_dict()  # flags(): feature dim 16, hidden 32
     assert {k: v.shape for k, v in model["sf_network"].items()} == {k: v.shape for k, v in live.items()}
-    assert model["w"].shape == (128,)
-    count = sum(v.numel() for v in live.values()) + 128
+    assert model["w"].shape == (16,)
+    count = sum(v.numel() for v in live.values()) + 16
     assert count * 4 <= path.stat().st_size < count * 4 * 1.02 + 20_000, (path.stat().st_size, count * 4)
 
 
@@ -711,7 +712,7 @@ def test_track_logs_to_wandb_offline(tmp_path, monkeypatch):
 def test_paper_sizes_on_a_cpu_warn_with_a_rough_duration(tmp_path, monkeypatch, capfd):
     """The warning comes before the first env step: the script's set-up in this process, stopped there."""
     until_the_loop("dqn", [*flags(total_timesteps=60, steps_per_task=60, obs_size=84, batch_size=32,
-                                  train_frequency=16, eval_frequency=60, eval_steps=1), "--runs-dir", tmp_path],
-                   monkeypatch)
+                                  train_frequency=16, eval_frequency=60, eval_steps=1, feature_dim=128, hidden_dim=256),
+                           "--runs-dir", tmp_path], monkeypatch)
     (warning,) = [line for line in capfd.readouterr().err.splitlines() if line.startswith("warning:")]
     assert warning.startswith("warning: paper-scale networks on the CPU: roughly 0:00:")

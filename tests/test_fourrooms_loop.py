@@ -13,7 +13,8 @@ pytestmark = pytest.mark.slow  # in-process runs of the scripts: seconds each, o
 ARGS = ["--total-timesteps", "90", "--steps-per-task", "90", "--learning-starts", "20", "--train-frequency", "1",
         "--batch-size", "4", "--buffer-size", "200", "--eval-frequency", "90", "--eval-steps", "10", "--obs-size",
         "16", "--max-episode-steps", "25", "--checkpoint-frequency", "0", "--exploration-steps", "40",
-        "--start-e", "0.9", "--end-e", "0.2", "--target-network-frequency", "15", "--no-progress"]
+        "--start-e", "0.9", "--end-e", "0.2", "--target-network-frequency", "15", "--feature-dim", "16",
+        "--hidden-dim", "32", "--no-progress"]
 
 
 def line_of(name, text):

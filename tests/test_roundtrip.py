@@ -36,7 +36,7 @@ SCRIPTS = (*FOURROOMS, *CONTINUOUS, "ppo")
 FOURROOMS_ARGS = ["--total-timesteps", "200", "--steps-per-task", "100", "--learning-starts", "20",
                   "--train-frequency", "2", "--batch-size", "8", "--buffer-size", "1000", "--eval-frequency", "25",
                   "--eval-steps", "30", "--obs-size", "16", "--max-episode-steps", "25", "--checkpoint-frequency",
-                  "50"]
+                  "50", "--feature-dim", "16", "--hidden-dim", "32"]
 # the first checkpoint at the first episode end (step 1000), after the evaluation at that step
 CONTINUOUS_ARGS = ["--env-id", "cheetah", "--total-timesteps", "3000", "--learning-starts", "700", "--batch-size",
                    "16", "--hidden-dim", "16", "--buffer-size", "3000", "--eval-frequency", "1000",

@@ -278,7 +278,8 @@ BODIES = ["--env-id", "cheetah", "--total-timesteps", "800", "--learning-starts"
           "--drift", "periodic"]  # 150 updates: losses logged at 100
 ROOMS = ["--total-timesteps", "160", "--steps-per-task", "80", "--learning-starts", "50", "--train-frequency", "1",
          "--batch-size", "4", "--buffer-size", "500", "--eval-frequency", "100", "--eval-steps", "20",
-         "--obs-size", "8", "--max-episode-steps", "30", "--no-progress", "--drift", "ou"]  # 110 updates
+         "--obs-size", "8", "--max-episode-steps", "30", "--feature-dim", "16", "--hidden-dim", "32", "--no-progress",
+         "--drift", "ou"]  # 110 updates
 SLOW_TAGS = {f"attention/u{k}" for k in range(2, 10)} | {"attention/gain"} | {
     f"consolidation/u{k}_distance" for k in range(2, 10)}
 _RUNS = {}
