@@ -654,7 +654,7 @@ def summary_status(run_dir):
 
 
 @pytest.mark.slow
-def test_ctrl_c_checkpoints_says_how_to_resume_and_resumes(uninterrupted, tmp_path):
+def test_ctrl_c_checkpoints_says_how_to_resume_and_resumes(uninterrupted, tmp_path, monkeypatch, capfd):
     """A real SIGINT mid-episode: the run stops at the end of that env step with a checkpoint of it (the running
     episode included), and the resumed run continues that episode to the uninterrupted run's numbers and curves."""
     process, run_dir = start_and_wait_for_checkpoint("sf", tmp_path / "runs")  # then stop it mid-run
@@ -674,8 +674,9 @@ def test_ctrl_c_checkpoints_says_how_to_resume_and_resumes(uninterrupted, tmp_pa
     proc, _ = run_script("sf", ["--resume", run_dir], tmp_path / "runs")
     assert proc.returncode == 0, proc.stderr[-3000:]
     assert_same_run(run_dir, uninterrupted["sf"])
-    proc, _ = run_script("sf", ["--resume", run_dir], tmp_path / "runs")  # finished: nothing to resume
-    assert proc.returncode == 2 and "already finished" in proc.stderr
+    with pytest.raises(SystemExit) as stopped:  # finished: nothing to resume (the refusal in this process)
+        Script("sf", monkeypatch).run(["--resume", run_dir])
+    assert stopped.value.code == 2 and "already finished" in capfd.readouterr().err
 
 
 # --- bad input and failures ------------------------------------------------------------------------------------

@@ -9,7 +9,8 @@ import numpy as np
 import pytest
 import torch
 from test_continuous import start_and_wait_for_checkpoint, values
-from util import assert_same_run, load_script, run_script, scalars, summary
+from inprocess import Script
+from util import assert_same_run, load_script, run_dirs, run_script, scalars, summary
 
 import envs
 
@@ -284,9 +285,12 @@ def test_compile_gives_the_plain_numbers(tmp_path_factory):
     assert s["losses"] == pytest.approx(plain["losses"], rel=1e-4, abs=1e-7)
 
 
-@pytest.mark.slow
-def test_bad_input_one_line_exit_2_no_run_folder(tmp_path):
-    proc, dirs = run_script("ppo", [*TINY, "--num-minibatches", "3"], tmp_path / "runs", timeout=120)
-    assert proc.returncode == 2, proc.stderr[-2000:]
-    assert "error: --num-minibatches (3) must divide --num-envs x --num-steps (512)" in proc.stderr
-    assert "Traceback" not in proc.stderr and dirs == []
+def test_bad_input_one_line_exit_2_no_run_folder(tmp_path, monkeypatch, capfd):
+    """The script's main block in this process (as test_continuous.py's, whose two process runs check the exit
+    status of the process itself)."""
+    with pytest.raises(SystemExit) as stopped:
+        Script("ppo", monkeypatch).run([*TINY, "--num-minibatches", "3", "--runs-dir", tmp_path / "runs"])
+    assert stopped.value.code == 2
+    assert capfd.readouterr().err.strip().splitlines() == [
+        "error: --num-minibatches (3) must divide --num-envs x --num-steps (512)"]
+    assert run_dirs(tmp_path / "runs") == []
