@@ -8,10 +8,13 @@ from inprocess import Script, main_loop_first_line
 from test_roundtrip import FOURROOMS
 from util import ROOT
 
+pytestmark = pytest.mark.slow  # in-process runs of the scripts: seconds each, out of `-m "not slow"`
+
 ARGS = ["--total-timesteps", "90", "--steps-per-task", "90", "--learning-starts", "20", "--train-frequency", "1",
         "--batch-size", "4", "--buffer-size", "200", "--eval-frequency", "90", "--eval-steps", "10", "--obs-size",
         "16", "--max-episode-steps", "25", "--checkpoint-frequency", "0", "--exploration-steps", "40",
-        "--start-e", "0.9", "--end-e", "0.2", "--target-network-frequency", "15", "--no-progress"]
+        "--start-e", "0.9", "--end-e", "0.2", "--target-network-frequency", "15", "--feature-dim", "16",
+        "--hidden-dim", "32", "--no-progress"]
 
 
 def line_of(name, text):

@@ -9,11 +9,12 @@ import numpy as np
 import pytest
 import torch
 from test_continuous import start_and_wait_for_checkpoint, values
-from util import assert_same_run, load_script, run_script, scalars, summary
+from inprocess import Script
+from util import assert_same_run, load_script, run_dirs, run_script, scalars, summary
 
 import envs
 
-DRIFTS = ("periodic", "nonperiodic", "ou", "none")
+DRIFTS = ("periodic", "ou")  # each drift process itself: tests/test_envs.py; the other two kinds: test_continuous.py
 TINY = ["--env-id", "cheetah", "--num-envs", "2", "--num-steps", "256", "--num-minibatches", "4",
         "--update-epochs", "2", "--hidden-dim", "16", "--total-timesteps", "4608", "--eval-frequency", "3000",
         "--eval-episodes", "1", "--drift-period", "3000", "--episodes-per-change", "1", "--checkpoint-frequency",
@@ -236,10 +237,7 @@ def test_smoke_run(drift, tmp_path_factory):
     assert [v for step, v in tags["drift/value"] if step == 2000] == pytest.approx([scales[0]] * 2)
     assert [v for step, v in tags["drift/value"] if step == 4000] == pytest.approx([scales[1]] * 2)
     assert logged[4608] == pytest.approx(scales[2])
-    if drift == "none":
-        assert set(scales) == {1.0}
-    else:
-        assert len(set(scales)) == 3 and all(0.2 - 1e-6 <= x <= 1.8 + 1e-6 for x in scales)
+    assert len(set(scales)) == 3 and all(0.2 - 1e-6 <= x <= 1.8 + 1e-6 for x in scales)
 
 
 @pytest.mark.slow
@@ -287,9 +285,12 @@ def test_compile_gives_the_plain_numbers(tmp_path_factory):
     assert s["losses"] == pytest.approx(plain["losses"], rel=1e-4, abs=1e-7)
 
 
-@pytest.mark.slow
-def test_bad_input_one_line_exit_2_no_run_folder(tmp_path):
-    proc, dirs = run_script("ppo", [*TINY, "--num-minibatches", "3"], tmp_path / "runs", timeout=120)
-    assert proc.returncode == 2, proc.stderr[-2000:]
-    assert "error: --num-minibatches (3) must divide --num-envs x --num-steps (512)" in proc.stderr
-    assert "Traceback" not in proc.stderr and dirs == []
+def test_bad_input_one_line_exit_2_no_run_folder(tmp_path, monkeypatch, capfd):
+    """The script's main block in this process (as test_continuous.py's, whose two process runs check the exit
+    status of the process itself)."""
+    with pytest.raises(SystemExit) as stopped:
+        Script("ppo", monkeypatch).run([*TINY, "--num-minibatches", "3", "--runs-dir", tmp_path / "runs"])
+    assert stopped.value.code == 2
+    assert capfd.readouterr().err.strip().splitlines() == [
+        "error: --num-minibatches (3) must divide --num-envs x --num-steps (512)"]
+    assert run_dirs(tmp_path / "runs") == []
