@@ -24,6 +24,7 @@ kB a run, so a sweep's results travel (and can be committed) without its run fol
 """
 import argparse
 import json
+import logging
 import sys
 from collections import defaultdict
 from pathlib import Path
@@ -233,6 +234,9 @@ def attention_series(run):
         return run.get("attention") or {}
     from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
+    # a resumed run's steps logged after its checkpoint are purged by design (the resume logs them again), which
+    # TensorBoard reports as "out of order ... TensorFlow restart": not news here
+    logging.getLogger("tensorboard").setLevel(logging.ERROR)
     events = EventAccumulator(str(run["dir"]), size_guidance={"scalars": 0})
     events.Reload()
     return {tag.split("/", 1)[1]: [[e.step, e.value] for e in events.Scalars(tag)]
