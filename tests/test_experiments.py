@@ -372,6 +372,9 @@ def test_claims_on_hand_made_runs(tmp_path):
         runs.append(claim_run("td3", "severe", seed, [0.0, 0.0], env_id="walker"))  # another experiment
     runs.append(claim_run("td3", "severe", 1, [0.0, 1e6]))  # the pilot's seed: left out
     runs.append(claim_run("sf_ewc", "severe", 2, [0.0, 1.0]))  # one seed: pending
+    for run in runs:  # TD3's three runs took 10, 20 and 30 minutes; the others record no wall time
+        if run["script"] == "td3" and run["env_id"] == "cheetah":
+            run["summary"]["wall_time_s"] = 600.0 * (run["seed"] - 1)
     exps = claims.experiments(runs, {2, 3, 4})
     assert list(exps) == [("cheetah", "periodic", None), ("walker", "periodic", None)]
     by_cell = exps[("cheetah", "periodic", None)]
@@ -398,6 +401,9 @@ def test_claims_on_hand_made_runs(tmp_path):
             in table)
     assert "TD3+SC (severe, K = 9, paper chain)" in table
     assert "| TD3 (severe) | 62.0 [59.5, 64.5] (n = 3) | 2: 61.0, 3: 62.0, 4: 63.0 |" in table
+    assert table.count("| 20 |\n") == 1 and "| TD3+SC (mild, K = 9) | not run | - |" in table  # every claim's cell listed
+    assert "| SF+SC (mild, K = 9) | not run |" in table and "| SF+EWC (severe) | 1.0 (n = 1) |" not in table
+    assert "34 runs; 1.0 core-hours by the wall times of the 3 that record one." in table
     export = tmp_path / "runs.json"
     export.write_text(json.dumps(dict(runs=[{k: v for k, v in r.items() if k != "dir"} for r in runs])))
     assert claims.main([str(export), "--seeds", "2", "3", "4", "--out", str(tmp_path / "claims.md"),

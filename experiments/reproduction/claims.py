@@ -211,15 +211,25 @@ def markdown(rows, by_cell):
                      else f"{len(att['seeds'])} seeds with attention so far")
             lines.append(f"| ({row['claim']}) | {label(att['cell'])}: attention on u2..u5 minus on u6..u9 (uniform: "
                          f"0) | {value} | {row['verdict']} | - | - |")
-    lines += ["", "| cell | mean evaluation return | each seed's (seed: value) | last evaluation | AUC / 1e6 |",
-              "| --- | --- | --- | --- | --- |"]
-    for c, rs in sorted(by_cell.items(), key=lambda kv: (kv[0][1] != SEVERE, label(kv[0]))):
-        rs, n = sorted(rs, key=lambda r: r["seed"]), len(rs)
+    lines += ["", "| cell | mean evaluation return | each seed's (seed: value) | last evaluation | AUC / 1e6 | "
+              "minutes a run (wall) |", "| --- | --- | --- | --- | --- | --- |"]
+    hours = []
+    for c in sorted(CELLS | set(by_cell), key=lambda c: (c[1] != SEVERE, label(c))):
+        rs = sorted(by_cell.get(c, []), key=lambda r: r["seed"])
+        if not rs:  # a claim's cell that did not run (cut, or not yet)
+            lines.append(f"| {label(c)} | not run | - | - | - | - |")
+            continue
         measures = [run_measure(r) for r in rs]
         last = t_ci([r["summary"]["eval_returns"][-1] for r in rs])
         auc = t_ci([r["summary"]["auc"] / 1e6 for r in rs])
         each = ", ".join(f"{r['seed']}: {m:.1f}" for r, m in zip(rs, measures))
-        lines.append(f"| {label(c)} | {fmt(t_ci(measures), n)} | {each} | {fmt(last, n)} | {fmt(auc, n)} |")
+        walls = [r["summary"]["wall_time_s"] for r in rs if r["summary"].get("wall_time_s")]
+        hours += [w / 3600 for w in walls]
+        minutes = f"{np.mean(walls) / 60:.0f}" if walls else "-"
+        lines.append(f"| {label(c)} | {fmt(t_ci(measures), len(rs))} | {each} | {fmt(last, len(rs))} | "
+                     f"{fmt(auc, len(rs))} | {minutes} |")
+    runs = sum(len(rs) for rs in by_cell.values())
+    lines += ["", f"{runs} runs; {sum(hours):.1f} core-hours by the wall times of the {len(hours)} that record one."]
     return "\n".join(lines) + "\n"
 
 
