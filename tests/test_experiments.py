@@ -401,8 +401,9 @@ def test_claims_on_hand_made_runs(tmp_path):
             in table)
     assert "TD3+SC (severe, K = 9, paper chain)" in table
     assert "| TD3 (severe) | 62.0 [59.5, 64.5] (n = 3) | 2: 61.0, 3: 62.0, 4: 63.0 |" in table
-    assert table.count("| 20 |\n") == 1 and "| TD3+SC (mild, K = 9) | not run | - |" in table  # every claim's cell listed
-    assert "| SF+SC (mild, K = 9) | not run |" in table and "| SF+EWC (severe) | 1.0 (n = 1) |" not in table
+    assert table.count("| 20 |\n") == 1  # TD3's mean wall minutes; the cells without wall times show "-"
+    assert "| TD3+SC (mild, K = 9) | not run | - |" in table and "| SF+SC (mild, K = 9) | not run |" in table
+    assert "| SF+EWC (severe) | 0.5 (n = 1) | 2: 0.5 | 1.0 (n = 1) |" in table  # one seed: no interval
     assert "34 runs; 1.0 core-hours by the wall times of the 3 that record one." in table
     export = tmp_path / "runs.json"
     export.write_text(json.dumps(dict(runs=[{k: v for k, v in r.items() if k != "dir"} for r in runs])))

@@ -213,7 +213,7 @@ def markdown(rows, by_cell):
                          f"0) | {value} | {row['verdict']} | - | - |")
     lines += ["", "| cell | mean evaluation return | each seed's (seed: value) | last evaluation | AUC / 1e6 | "
               "minutes a run (wall) |", "| --- | --- | --- | --- | --- | --- |"]
-    hours = []
+    walls = []  # the wall times (s) of the runs that record one
     for c in sorted(CELLS | set(by_cell), key=lambda c: (c[1] != SEVERE, label(c))):
         rs = sorted(by_cell.get(c, []), key=lambda r: r["seed"])
         if not rs:  # a claim's cell that did not run (cut, or not yet)
@@ -223,13 +223,14 @@ def markdown(rows, by_cell):
         last = t_ci([r["summary"]["eval_returns"][-1] for r in rs])
         auc = t_ci([r["summary"]["auc"] / 1e6 for r in rs])
         each = ", ".join(f"{r['seed']}: {m:.1f}" for r, m in zip(rs, measures))
-        walls = [r["summary"]["wall_time_s"] for r in rs if r["summary"].get("wall_time_s")]
-        hours += [w / 3600 for w in walls]
-        minutes = f"{np.mean(walls) / 60:.0f}" if walls else "-"
+        cell_walls = [r["summary"]["wall_time_s"] for r in rs if r["summary"].get("wall_time_s")]
+        walls += cell_walls
+        minutes = f"{np.mean(cell_walls) / 60:.0f}" if cell_walls else "-"
         lines.append(f"| {label(c)} | {fmt(t_ci(measures), len(rs))} | {each} | {fmt(last, len(rs))} | "
                      f"{fmt(auc, len(rs))} | {minutes} |")
     runs = sum(len(rs) for rs in by_cell.values())
-    lines += ["", f"{runs} runs; {sum(hours):.1f} core-hours by the wall times of the {len(hours)} that record one."]
+    lines += ["", f"{runs} runs; {sum(walls) / 3600:.1f} core-hours by the wall times of the {len(walls)} that "
+              "record one."]
     return "\n".join(lines) + "\n"
 
 
