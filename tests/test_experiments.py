@@ -323,7 +323,8 @@ def test_claims_t_interval_and_verdicts_by_hand():
     assert claims.paired_verdict((1, -0.1, 2)) == "inconclusive"
     assert claims.combine(["held", "held"]) == "held" and claims.combine(["held", "inconclusive"]) == "inconclusive"
     assert claims.combine(["held", "not held", "inconclusive"]) == "not held"
-    assert claims.combine(["held", "pending"]) == "pending"
+    assert claims.combine(["held", "pending"]) == "pending" and claims.combine(["inconclusive", "pending"]) == "pending"
+    assert claims.combine(["pending", "not held", "held"]) == "not held"  # a cut cell cannot rescue a failed part
 
 
 def claim_run(script, severity, seed, returns, attention=None, env_id="cheetah", k=9, chain="authors"):
@@ -380,7 +381,7 @@ def test_claims_on_hand_made_runs(tmp_path):
     by_cell = exps[("cheetah", "periodic", None)]
     rows = {row["claim"]: row for row in claims.claims(by_cell)}
     assert {c: row["verdict"] for c, row in rows.items()} == {
-        "a": "held", "b": "pending", "c": "pending", "d": "not held", "e": "held", "chain": "pending"}
+        "a": "held", "b": "pending", "c": "not held", "d": "not held", "e": "held", "chain": "pending"}  # c: mild unrun
     b = rows["b"]["comparisons"][0]
     assert b["paired_verdict"] == "held" and b["paired"] == (10.0, 10.0, 10.0) and b["unpaired_verdict"] == "held"
     assert rows["b"]["comparisons"][1]["paired_verdict"] == "pending"

@@ -94,11 +94,12 @@ def paired_verdict(interval):
 
 
 def combine(verdicts):
-    """A claim's verdict from its comparisons'; "pending" while any comparison lacks seeds."""
-    if "pending" in verdicts:
-        return "pending"
+    """A claim's verdict from its comparisons': not held when any is, whatever the others; else "pending" while any
+    comparison lacks seeds (a cut cell's stays so)."""
     if "not held" in verdicts:
         return "not held"
+    if "pending" in verdicts:
+        return "pending"
     return "held" if all(v == "held" for v in verdicts) else "inconclusive"
 
 
