@@ -212,8 +212,10 @@ class Consolidation:
         self._masks, self._bounds = {}, None  # per mask state: (mask tensor, coef tensor); carried distance bounds
         self.fallbacks = 0  # authors' fused steps that ran the plain sweep because a clip might bind
         self.fused = fused
+        self._rows = self.hidden.unbind(0)  # u_2..u_K as separate inputs: the compiler then fuses per column
+        self._urows = self._u.unbind(0)  # u_1..u_K, views made once (the plain sweep indexes them 3 times a move)
+        self._sq_distances, self._sq_distance = fused_sq_distances, fused_sq_distance  # the clip's bounds
         if fused:  # the same step as one compiled pass over the chain, in place
-            self._rows = self.hidden.unbind(0)  # u_2..u_K as separate inputs: the compiler then fuses per column
             self._fused_step = compiled(fused_step if chain == "paper" else fused_authors_step)
             if chain == "authors" and self.clip:
                 self._sq_distances, self._sq_distance = compiled(fused_sq_distances), compiled(fused_sq_distance)
@@ -282,14 +284,17 @@ class Consolidation:
 
     def _authors_step(self):
         _, coef_t, coef = self._mask_state()
-        if self.fused:
-            if not self.clip or self._clip_cannot_bind(coef):
-                self._fused_step(self.live, coef_t, *self._rows)
-                self._version = self.hidden._version
-                return
-            self.fallbacks += 1
+        # a clip that cannot bind scales every move by exactly 1, so it is skipped where the check costs no sync
+        check = self.fused or self.live.device.type == "cpu"
+        clip = self.clip and not (check and self._clip_cannot_bind(coef))
+        if clip:
+            self.fallbacks += self.fused
             self._bounds = None  # re-measured at the next step
-        u, d = self._u, self._out
+        elif self.fused:
+            self._fused_step(self.live, coef_t, *self._rows)
+            self._version = self.hidden._version
+            return
+        u, d = self._urows, self._out
         u[0].copy_(self.live)  # u_1^{t+1/2}, in the chain's dtype
 
         def move(i, j, a):  # beaker i += clip(a (beaker j - beaker i)); j None: toward 0 (the leak)
@@ -299,7 +304,7 @@ class Consolidation:
                 torch.mul(u[i], -a, out=d)
             else:
                 torch.sub(u[j], u[i], out=d).mul_(a)
-            if self.clip:
+            if clip:
                 norm = torch.linalg.vector_norm(d)
                 d.mul_(torch.clamp(self.clip / (norm + CLIP_EPS), max=1.0))
             u[i].add_(d)
@@ -309,6 +314,7 @@ class Consolidation:
             move(i, i - 1, coef[2 * i - 1])  # forward, from the new beaker i-1
             move(i, i + 1, coef[2 * i]) if i < K - 1 else move(i, None, self._leak)  # recall, or the leak
         self.live.copy_(u[0])  # u_1^{t+1}, rounded once into the live params
+        self._version = self.hidden._version
 
     def _clip_cannot_bind(self, coef):
         """Whether no move of this sweep can reach the clip, from bounds on the neighbouring rows' distances:

@@ -68,6 +68,8 @@ class Args:
     """if toggled, torch.compile the update functions (opt-in fast path; its compile time is left out of SPS)"""
     cudagraphs: bool = False
     """if toggled, also replay the compiled updates as CUDA graphs (mode "reduce-overhead"; CUDA only)"""
+    threads: int = 1
+    """torch's CPU threads (0: torch's default, one a core); more gain nothing here (docs/benchmarks.md#threads)"""
     track: bool = False
     """if toggled, this experiment will be tracked with Weights and Biases (needs `pip install wandb`)"""
     wandb_project_name: str = "fast-slow-sf"
@@ -169,6 +171,8 @@ class Args:
 
 def validate(args):
     """Refuse bad input before any work (ValueError saying what is wrong)."""
+    if args.threads < 0:
+        raise ValueError(f"--threads must be >= 0 (0: torch's default), got {args.threads}")
     envs.check_env_id(args.env_id)
     if args.env_id != envs.FOURROOMS:
         raise ValueError(f"this script runs slippery four rooms only (--env-id {envs.FOURROOMS}), got {args.env_id!r}")
@@ -587,6 +591,8 @@ if __name__ == "__main__":
         os.environ.setdefault("CUBLAS_WORKSPACE_CONFIG", ":4096:8")  # cuBLAS reproducibility; before CUDA starts
     torch.backends.cudnn.deterministic = args.torch_deterministic
     torch.use_deterministic_algorithms(args.torch_deterministic)
+    if args.threads:  # torch's default, a thread a core, oversubscribes a machine that runs anything else
+        torch.set_num_threads(args.threads)
     device = torch.device("cuda" if torch.cuda.is_available() and args.cuda else "cpu")
 
     history = dict(eval_steps=[], eval_returns=[], eval_lengths=[], eval_episodes=[], eval_tasks=[])
@@ -613,8 +619,9 @@ if __name__ == "__main__":
 
         sf_network = SFNetwork(obs_shape, n_actions, args.feature_dim, args.hidden_dim).to(device)
         target_network = copy.deepcopy(sf_network)
-        optimizer = torch.optim.Adam(sf_network.parameters(), lr=args.learning_rate,
-                                     capturable=args.cudagraphs)  # Adam's step count on the GPU, for CUDA graphs
+        # fused Adam: one kernel a step (docs/benchmarks.md#small-widths); a compiled update traces its own
+        adam = dict(fused=not (args.compile or args.cudagraphs), capturable=args.cudagraphs)
+        optimizer = torch.optim.Adam(sf_network.parameters(), lr=args.learning_rate, **adam)
         init = ([list(SFNetwork(obs_shape, n_actions, args.feature_dim, args.hidden_dim).parameters())
                  for _ in range(args.num_consolidation_variables - 1)]
                 if args.chain == "authors" and args.independent_init else None)  # u_2..u_K: fresh nets
@@ -624,7 +631,7 @@ if __name__ == "__main__":
                                       clip=args.consolidation_clip, init=init)
         w = torch.rand(args.feature_dim, device=device)  # the authors' init: uniform [0, 1)^d, unit norm
         w = nn.Parameter(w / w.norm())
-        w_optimizer = torch.optim.Adam([w], lr=args.w_learning_rate, capturable=args.cudagraphs)
+        w_optimizer = torch.optim.Adam([w], lr=args.w_learning_rate, **adam)
         rb = ReplayBuffer(args.buffer_size, obs_shape, args.n_step, args.gamma, np.random.default_rng(args.seed))
         eval_rng = np.random.default_rng(args.seed + 100)
         stateful = dict(sf_network=sf_network, target_network=target_network, optimizer=optimizer,

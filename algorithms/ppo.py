@@ -59,6 +59,8 @@ class Args:
     """if toggled, torch.compile the update and the rollout's action step (opt-in; compile time left out of SPS)"""
     cudagraphs: bool = False
     """if toggled, also replay the compiled functions as CUDA graphs (mode "reduce-overhead"; CUDA only)"""
+    threads: int = 1
+    """torch's CPU threads (0: torch's default, one a core); more gain nothing here (docs/benchmarks.md#threads)"""
     track: bool = False
     """if toggled, this experiment will be tracked with Weights and Biases (needs `pip install wandb`)"""
     wandb_project_name: str = "fast-slow-sf"
@@ -141,6 +143,8 @@ def paper_budget(env_id):
 
 def validate(args):
     """Refuse bad input before any work (ValueError saying what is wrong)."""
+    if args.threads < 0:
+        raise ValueError(f"--threads must be >= 0 (0: torch's default), got {args.threads}")
     if args.env_id == envs.FOURROOMS:
         raise ValueError("this script is for the DeepMind Control bodies; four rooms has discrete actions")
     envs.check_env_id(args.env_id, fourrooms=False)
@@ -448,6 +452,8 @@ if __name__ == "__main__":
         os.environ.setdefault("CUBLAS_WORKSPACE_CONFIG", ":4096:8")  # cuBLAS reproducibility; before CUDA starts
     torch.backends.cudnn.deterministic = args.torch_deterministic
     torch.use_deterministic_algorithms(args.torch_deterministic)
+    if args.threads:  # torch's default, a thread a core, oversubscribes a machine that runs anything else
+        torch.set_num_threads(args.threads)
     device = torch.device("cuda" if torch.cuda.is_available() and args.cuda else "cpu")
 
     eval_steps, eval_returns, losses, status, error, train_envs, eval_env = [], [], {}, "ok", None, [], None
@@ -477,8 +483,9 @@ if __name__ == "__main__":
         agent = Agent(obs_dim, act_dim, args.hidden_dim).to(device)
         # --compile: the lr a tensor, annealed in place (a new float each iteration would compile the step again)
         lr = torch.tensor(args.learning_rate, device=device) if args.compile or args.cudagraphs else args.learning_rate
-        optimizer = optim.Adam(agent.parameters(), lr=lr, eps=1e-5,
-                               capturable=args.cudagraphs)  # Adam's step count on the GPU, for CUDA graphs
+        # fused Adam: one kernel a step (docs/benchmarks.md#small-widths); a compiled update traces its own
+        adam = dict(fused=not (args.compile or args.cudagraphs), capturable=args.cudagraphs)
+        optimizer = optim.Adam(agent.parameters(), lr=lr, eps=1e-5, **adam)
         obs_rms = RunningMeanStd(obs_dim)
         stateful = dict(agent=agent, optimizer=optimizer, obs_rms=obs_rms)
         act = agent.get_action_and_value  # the rollout's action step, once per env step

@@ -64,6 +64,8 @@ class Args:
     """if toggled, torch.compile the update functions (opt-in fast path; its compile time is left out of SPS)"""
     cudagraphs: bool = False
     """if toggled, also replay the compiled updates as CUDA graphs (mode "reduce-overhead"; CUDA only)"""
+    threads: int = 1
+    """torch's CPU threads (0: torch's default, one a core); more gain nothing here (docs/benchmarks.md#threads)"""
     track: bool = False
     """if toggled, this experiment will be tracked with Weights and Biases (needs `pip install wandb`)"""
     wandb_project_name: str = "fast-slow-sf"
@@ -168,6 +170,8 @@ def paper_w_learning_rate(env_id):
 
 def validate(args):
     """Refuse bad input before any work (ValueError saying what is wrong)."""
+    if args.threads < 0:
+        raise ValueError(f"--threads must be >= 0 (0: torch's default), got {args.threads}")
     if args.env_id == envs.FOURROOMS:
         raise ValueError("this script is for the DeepMind Control bodies; four rooms has discrete actions")
     envs.check_env_id(args.env_id, fourrooms=False)
@@ -382,7 +386,7 @@ def update_actor(data, actor, sf, w, stddev, stddev_clip, actor_optimizer):
     actions = TruncatedNormal(actor(actor_input(data["obs"], w)), stddev).sample(clip=stddev_clip)
     actor_loss = -torch.min(*sf(data["obs"], actions, w.detach())).mean()
     actor_optimizer.zero_grad()
-    actor_loss.backward()
+    actor_loss.backward(inputs=list(actor.parameters()))  # no gradient for the critic's weights
     actor_optimizer.step()
     return actor_loss.detach()
 
@@ -407,9 +411,8 @@ class Compiled:
 
 
 def soft_update(net, target, tau):
-    with torch.no_grad():
-        for p, tp in zip(net.parameters(), target.parameters()):
-            tp.lerp_(p, tau)
+    with torch.no_grad():  # one foreach call: the per-tensor lerp_'s numbers, with less Python
+        torch._foreach_lerp_(list(target.parameters()), list(net.parameters()), tau)
 
 
 def evaluate(policy, eval_env, episodes):
@@ -501,6 +504,8 @@ if __name__ == "__main__":
         os.environ.setdefault("CUBLAS_WORKSPACE_CONFIG", ":4096:8")  # cuBLAS reproducibility; before CUDA starts
     torch.backends.cudnn.deterministic = args.torch_deterministic
     torch.use_deterministic_algorithms(args.torch_deterministic)
+    if args.threads:  # torch's default, a thread a core, oversubscribes a machine that runs anything else
+        torch.set_num_threads(args.threads)
     device = torch.device("cuda" if torch.cuda.is_available() and args.cuda else "cpu")
 
     eval_steps, eval_returns, losses, status, error, env, eval_env = [], [], {}, "ok", None, None, None
@@ -530,10 +535,11 @@ if __name__ == "__main__":
         sf = SFNetwork(obs_dim, act_dim, args.feature_dim, args.hidden_dim).to(device)
         w = nn.Parameter(torch.randn(args.feature_dim, device=device))  # reward weights, N(0, I)
         target_heads = copy.deepcopy(sf.heads)  # no target feature net, no target actor
-        q_optimizer = optim.Adam(list(sf.parameters()), lr=args.learning_rate,
-                                 capturable=args.cudagraphs)  # Adam's step count on the GPU, for CUDA graphs
-        actor_optimizer = optim.Adam(list(actor.parameters()), lr=args.learning_rate, capturable=args.cudagraphs)
-        w_optimizer = optim.Adam([w], lr=args.w_learning_rate, capturable=args.cudagraphs)
+        # fused Adam: one kernel a step (docs/benchmarks.md#small-widths); a compiled update traces its own
+        adam = dict(fused=not (args.compile or args.cudagraphs), capturable=args.cudagraphs)
+        q_optimizer = optim.Adam(list(sf.parameters()), lr=args.learning_rate, **adam)
+        actor_optimizer = optim.Adam(list(actor.parameters()), lr=args.learning_rate, **adam)
+        w_optimizer = optim.Adam([w], lr=args.w_learning_rate, **adam)
         init = ([list(SFNetwork(obs_dim, act_dim, args.feature_dim, args.hidden_dim).parameters())
                  for _ in range(args.num_consolidation_variables - 1)]
                 if args.chain == "authors" and args.independent_init else None)  # u_2..u_K: fresh nets

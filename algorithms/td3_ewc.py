@@ -65,6 +65,8 @@ class Args:
     """if toggled, torch.compile the update functions (opt-in fast path; its compile time is left out of SPS)"""
     cudagraphs: bool = False
     """if toggled, also replay the compiled updates as CUDA graphs (mode "reduce-overhead"; CUDA only)"""
+    threads: int = 1
+    """torch's CPU threads (0: torch's default, one a core); more gain nothing here (docs/benchmarks.md#threads)"""
     track: bool = False
     """if toggled, this experiment will be tracked with Weights and Biases (needs `pip install wandb`)"""
     wandb_project_name: str = "fast-slow-sf"
@@ -143,6 +145,8 @@ def paper_budget(env_id):
 
 def validate(args):
     """Refuse bad input before any work (ValueError saying what is wrong)."""
+    if args.threads < 0:
+        raise ValueError(f"--threads must be >= 0 (0: torch's default), got {args.threads}")
     if args.env_id == envs.FOURROOMS:
         raise ValueError("this script is for the DeepMind Control bodies; four rooms has discrete actions")
     envs.check_env_id(args.env_id, fourrooms=False)
@@ -362,7 +366,7 @@ def update_actor(data, actor, qf, stddev, stddev_clip, actor_optimizer):
     actions = TruncatedNormal(actor(data["obs"]), stddev).sample(clip=stddev_clip)
     actor_loss = -torch.min(*qf(data["obs"], actions)).mean()
     actor_optimizer.zero_grad()
-    actor_loss.backward()
+    actor_loss.backward(inputs=list(actor.parameters()))  # no gradient for the critic's weights
     actor_optimizer.step()
     return actor_loss.detach()
 
@@ -387,9 +391,8 @@ class Compiled:
 
 
 def soft_update(net, target, tau):
-    with torch.no_grad():
-        for p, tp in zip(net.parameters(), target.parameters()):
-            tp.lerp_(p, tau)
+    with torch.no_grad():  # one foreach call: the per-tensor lerp_'s numbers, with less Python
+        torch._foreach_lerp_(list(target.parameters()), list(net.parameters()), tau)
 
 
 def evaluate(policy, eval_env, episodes):
@@ -481,6 +484,8 @@ if __name__ == "__main__":
         os.environ.setdefault("CUBLAS_WORKSPACE_CONFIG", ":4096:8")  # cuBLAS reproducibility; before CUDA starts
     torch.backends.cudnn.deterministic = args.torch_deterministic
     torch.use_deterministic_algorithms(args.torch_deterministic)
+    if args.threads:  # torch's default, a thread a core, oversubscribes a machine that runs anything else
+        torch.set_num_threads(args.threads)
     device = torch.device("cuda" if torch.cuda.is_available() and args.cuda else "cpu")
 
     eval_steps, eval_returns, losses, status, error, env, eval_env = [], [], {}, "ok", None, None, None
@@ -508,9 +513,10 @@ if __name__ == "__main__":
         actor = Actor(obs_dim, act_dim, args.hidden_dim).to(device)
         qf = Critic(obs_dim, act_dim, args.hidden_dim).to(device)
         qf_target = copy.deepcopy(qf)  # the target critic only: the target action comes from the live actor
-        q_optimizer = optim.Adam(list(qf.parameters()), lr=args.learning_rate,
-                                 capturable=args.cudagraphs)  # Adam's step count on the GPU, for CUDA graphs
-        actor_optimizer = optim.Adam(list(actor.parameters()), lr=args.learning_rate, capturable=args.cudagraphs)
+        # fused Adam: one kernel a step (docs/benchmarks.md#small-widths); a compiled update traces its own
+        adam = dict(fused=not (args.compile or args.cudagraphs), capturable=args.cudagraphs)
+        q_optimizer = optim.Adam(list(qf.parameters()), lr=args.learning_rate, **adam)
+        actor_optimizer = optim.Adam(list(actor.parameters()), lr=args.learning_rate, **adam)
         rb = ReplayBuffer(args.buffer_size, obs_dim, act_dim, args.n_step, args.gamma, args.seed)
         stateful = dict(actor=actor, qf=qf, qf_target=qf_target, q_optimizer=q_optimizer,
                         actor_optimizer=actor_optimizer, rb=rb)
