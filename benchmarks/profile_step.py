@@ -1,8 +1,9 @@
-"""Where the time of a training step goes: td3.py, sf_sc.py and dqn_sf_sc.py under cProfile, split by category.
+"""Where the time of a training step goes: algorithm scripts under cProfile, split by category.
 
 Each script runs as a user runs it, with the config of benchmarks/script_sps.py's family (bodies: cheetah,
-hidden 256, batch 256, learning from step 1000; four rooms: the paper network at 84x84, batch 32, an update every
-16 steps, learning from step 50), as `python -m cProfile -o out.prof algorithms/<script>.py ...`. The loop's wall
+hidden / batch 256 unless --hidden-dim / --batch-size say otherwise, learning from step 1000; four rooms: the paper
+network at 84x84, batch 32, an update every 16 steps, learning from step 50), as
+`python -m cProfile -o out.prof algorithms/<script>.py ...`. The loop's wall
 time is the run's own clock (summary.json wall_time_s: from just before the envs are built to the end of the
 loop, the final evaluation included) less the setup, split into:
 
@@ -11,9 +12,13 @@ loop, the final evaluation included) less the setup, split into:
                  its exploration noise and conversions, and the random actions (before learning; epsilon)
   replay add     ReplayBuffer.add (and start_episode)
   replay sample  ReplayBuffer.sample and the conversion of the batch to tensors
-  update         the script's update functions (td_target, update_*, soft_update; the target network copy),
-                 their forward, backward and optimizer steps, without the consolidation step
-  consolidation  Consolidation.step (called inside the update)
+  td_target      the TD target (its forward passes under no_grad)
+  critic update  update_critics / update_sf / update_q: forward, loss, backward (the optimizer step apart)
+  update_w       the SF scripts' reward-weight update (w's optimizer step apart)
+  actor update   update_actor: the actor's forward, the critic's, the backward (the optimizer step apart)
+  soft update    soft_update (the target's Polyak step; four rooms: the periodic target copy)
+  optimizer      every Adam step (Optimizer.step, called from the update functions)
+  consolidation  Consolidation.step (called inside the critic update)
   logging        SummaryWriter calls, the values read for them (.item(), isfinite, distances), episode prints
   evaluation     evaluate() and match_drift
   other          the rest: the loop's own Python, progress, time checks
@@ -42,9 +47,13 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from script_sps import ROOT, family_flags  # noqa: E402
 
-CATEGORIES = ("env step", "action", "replay add", "replay sample", "update", "consolidation", "logging",
-              "evaluation", "setup")
-FAMILY = {"td3": "bodies", "sf_sc": "bodies", "dqn_sf_sc": "fourrooms"}
+CATEGORIES = ("env step", "action", "replay add", "replay sample", "td_target", "critic update", "update_w",
+              "actor update", "soft update", "optimizer", "consolidation", "logging", "evaluation", "setup")
+FAMILY = {"td3": "bodies", "td3_sc": "bodies", "sf": "bodies", "sf_sc": "bodies", "dqn": "fourrooms",
+          "dqn_sc": "fourrooms", "dqn_sf": "fourrooms", "dqn_sf_sc": "fourrooms"}
+UPDATES = {"td_target": "td_target", "update_critics": "critic update", "update_sf": "critic update",
+           "update_q": "critic update", "update_w": "update_w", "update_actor": "actor update",
+           "soft_update": "soft update"}
 ACTION_BUILTINS = ("torch.as_tensor", "torch.normal", "'clamp'", "'cpu'", "'numpy'", "'argmax'", "random.random")
 LOGGING_BUILTINS = ("'item'", "torch.isfinite", "'norm'", "'mean'", "builtins.print")
 
@@ -81,8 +90,8 @@ def classify(key, script, source):
             return "replay add"
         if name == "evaluate":
             return "evaluation"
-        if name in ("td_target", "soft_update") or name.startswith("update_"):
-            return "update"
+        if name in UPDATES:
+            return UPDATES[name]
         if name in ("actor_input", "linear_schedule"):
             return "action"
         return "setup" if name == "__init__" else None
@@ -95,7 +104,8 @@ def classify(key, script, source):
     if file == "module.py" and "nn" in filename:
         if name in ("_wrapped_call_impl", "_call_impl"):
             return "action"
-        return {"load_state_dict": "update", "state_dict": "update", "to": "setup", "parameters": "setup"}.get(name)
+        return {"load_state_dict": "soft update", "state_dict": "soft update", "to": "setup",
+                "parameters": "setup"}.get(name)
     if file == "grad_mode.py":
         return "action"  # the main loop's torch.no_grad() is the action's
     if file == "consolidation.py":
@@ -123,9 +133,17 @@ def breakdown(prof, script):
             unknown.append((cumulative, key))
         else:
             seconds[category] += cumulative
+    # the optimizer's steps run inside the update functions: moved out of their callers
+    for key, (_, _, _, _, callers) in stats.items():
+        if "optim" in key[0] and key[2] == "wrapper":
+            for caller, timing in callers.items():
+                if Path(caller[0]).resolve() == path and caller[2] in UPDATES:
+                    seconds[UPDATES[caller[2]]] -= timing[3]
+                    seconds["optimizer"] += timing[3]
+    # the chain's step (behind torch.compiler.disable, so its caller is not the script) runs in the critic update
     consolidation = sum(value[3] for key, value in stats.items() if key[0].endswith("consolidation.py")
                         and key[2] == "step")
-    seconds["update"] -= consolidation - seconds["consolidation"]  # it runs inside update_sf
+    seconds["critic update"] -= consolidation - seconds["consolidation"]
     seconds["consolidation"] = consolidation
     return seconds, sorted(unknown, reverse=True), stats[module][3]
 
@@ -136,6 +154,8 @@ def main():
     parser.add_argument("--bodies-steps", type=int, default=3000, help="env steps of a bodies run (1000 random)")
     parser.add_argument("--fourrooms-steps", type=int, default=1000, help="env steps of a four-rooms run")
     parser.add_argument("--threads", type=int, default=1, help="OMP_NUM_THREADS (0: the caller's)")
+    parser.add_argument("--hidden-dim", type=int, default=256, help="bodies: hidden width")
+    parser.add_argument("--batch-size", type=int, default=256, help="bodies: batch size")
     parser.add_argument("--no-baseline", action="store_true", help="skip the unprofiled run of each script")
     parser.add_argument("--top", type=int, default=0, help="also list the N largest uncategorized callees")
     cli = parser.parse_args()
@@ -143,14 +163,15 @@ def main():
         for script in cli.scripts:
             family = FAMILY[script]
             steps = cli.bodies_steps if family == "bodies" else cli.fourrooms_steps
-            flags = family_flags(family, steps, cuda=False)
+            flags = family_flags(family, steps, False, cli.hidden_dim, cli.batch_size)
             prof, runs = Path(workdir, f"{script}.prof"), Path(workdir, f"{script}-runs")
             summary = run(script, flags, prof, runs, cli.threads)
             seconds, unknown, module_total = breakdown(prof, script)
             setup, n = seconds.pop("setup"), summary["global_step"]
             loop = summary["wall_time_s"] - setup
             seconds["other"] = loop - sum(seconds.values())
-            print(f"\n{script} ({family}, {n} env steps, {summary['n_updates']} updates, cpu, "
+            sizes = f"hidden {cli.hidden_dim}, batch {cli.batch_size}, " if family == "bodies" else ""
+            print(f"\n{script} ({family}, {sizes}{n} env steps, {summary['n_updates']} updates, cpu, "
                   f"OMP_NUM_THREADS={cli.threads or os.environ.get('OMP_NUM_THREADS', 'unset')}): loop "
                   f"{loop:.1f} s under cProfile, after {setup:.1f} s of setup in the script's clock "
                   f"(process {module_total:.1f} s, imports included)")
