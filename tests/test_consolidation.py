@@ -658,3 +658,26 @@ def test_authors_fused_step_equals_the_plain_step_clip_binding_or_not():
         c.step()
     assert torch.equal(chains[1].rows(), chains[0].rows()) and chains[1].fallbacks == 1
     assert torch.linalg.vector_norm(chains[0].hidden[1]).item() == pytest.approx(10.0, rel=1e-6)
+
+
+def test_authors_plain_step_skips_only_a_clip_that_cannot_bind():
+    """The plain sweep leaves out the clip's norms where the fused step's bounds say no move can reach the clip
+    (it would scale each move by exactly 1): bit for bit the sweep that clips every move, over 300 updates with
+    the masks opening and a huge push and back (the clip binds there, and the bounds must say so)."""
+    K, gen = 9, torch.Generator().manual_seed(4)
+    nets = [nn.Sequential(nn.Linear(7, 5), nn.Linear(5, 3)) for _ in range(2)]
+    nets[1].load_state_dict(nets[0].state_dict())
+    N = sum(p.numel() for p in nets[0].parameters())
+    init = [0.3 * torch.randn(N, generator=gen) for _ in range(K - 1)]
+    skipping, clipping = (Consolidation(list(net.parameters()), K, init=init) for net in nets)
+    clipping._clip_cannot_bind = lambda coef: False  # every move measured and clipped, as the reference sweep
+    bound_check, skipped = skipping._clip_cannot_bind, []
+    skipping._clip_cannot_bind = lambda coef: skipped.append(bound_check(coef)) or skipped[-1]
+    for t in range(300):
+        push = torch.randn(N, generator=gen) * 1e-2 + {150: 1e3, 151: -1e3}.get(t, 0.0)
+        for c in (skipping, clipping):
+            c.live.add_(push)
+            c.step()
+        assert torch.equal(skipping.rows(), clipping.rows()), t
+    assert not skipped[150] and sum(skipped) >= 290, (skipped[148:154], sum(skipped))  # skipped but at the push
+    assert torch.equal(flat(nets[0]), flat(nets[1]))
