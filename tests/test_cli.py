@@ -12,6 +12,7 @@ CASES = [
     (["--seed", "abc"], "--seed: invalid literal for int() with base 10: 'abc' (see --help)"),
     (["--no-such-flag", "1"], "unrecognized options: --no-such-flag, 1 (see --help)"),
     (["--seed"], "missing value for argument '--seed'"),
+    (["--threads", "-1"], "--threads must be >= 0 (0: torch's default), got -1"),
     (["--resume", "/no/such/folder"], "--resume /no/such/folder: no such folder"),
     (["--resume", "/no/such/folder", "--seed", "3"], "--resume continues a run with its own arguments; it takes no "
                                                       "--seed (only --progress / --no-progress)"),
