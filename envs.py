@@ -709,6 +709,22 @@ def make_env(env_id, drift="periodic", severity="severe", seed=0, **overrides):
     return _make_mass_env(env_id, drift, severity, seed, **overrides)
 
 
+def start_episodes(eval_env, copies):
+    """Start one evaluation episode in each of `copies` (envs built as eval_env) exactly as eval_env would start
+    them one after another: eval_env resets once per copy and the copy takes over that start (its state_dict,
+    held drift included), so the episodes can be stepped side by side. Returns their first observations, stacked."""
+    for copy_env in copies:
+        eval_env.reset()
+        copy_env.unwrapped.load_state_dict(eval_env.unwrapped.state_dict())
+        copy_env.unwrapped.physics_errors = 0  # end_episodes adds them to eval_env's count
+    return np.stack([copy_env.unwrapped.last_obs for copy_env in copies])
+
+
+def end_episodes(eval_env, copies):
+    """After start_episodes' episodes: their physics errors go to eval_env's count (the one checkpointed)."""
+    eval_env.unwrapped.physics_errors += sum(copy_env.unwrapped.physics_errors for copy_env in copies)
+
+
 def match_drift(eval_env, train_env):
     """Freeze eval_env at train_env's current drift value (and task) for an evaluation. Reads the training
     env's state without advancing its drift clock; call it before each evaluation."""

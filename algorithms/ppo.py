@@ -364,16 +364,17 @@ def env_step(env, action, next_scale):
     return obs, reward, terminated, truncated, info, final, start
 
 
-def evaluate(policy, eval_env, episodes):
-    """Mean return of `episodes` deterministic episodes (the eval env is held at the training drift)."""
-    returns = []
-    for _ in range(episodes):
-        obs, _ = eval_env.reset()
-        done, episode_return = False, 0.0
-        while not done:
-            obs, reward, terminated, truncated, _ = eval_env.step(policy(obs))
-            done, episode_return = terminated or truncated, episode_return + reward
-        returns.append(episode_return)
+def evaluate(policy, eval_env, copies):
+    """Mean return of one deterministic episode in each of `copies`, started as eval_env would start them one after
+    another (held at the training drift) and stepped side by side: one batched policy forward a step."""
+    obs, returns = envs.start_episodes(eval_env, copies), np.zeros(len(copies))
+    running = np.ones(len(copies), bool)
+    while running.any():
+        actions = policy(obs)  # every row, finished or not: the batch, and so its rounding, stays the same
+        for i in np.flatnonzero(running):
+            obs[i], reward, terminated, truncated, _ = copies[i].step(actions[i])
+            returns[i], running[i] = returns[i] + reward, not (terminated or truncated)
+    envs.end_episodes(eval_env, copies)
     return float(np.mean(returns))
 
 
@@ -457,6 +458,7 @@ if __name__ == "__main__":
     device = torch.device("cuda" if torch.cuda.is_available() and args.cuda else "cpu")
 
     eval_steps, eval_returns, losses, status, error, train_envs, eval_env = [], [], {}, "ok", None, [], None
+    eval_copies = []  # built with the eval env
     global_step, n_updates, iteration, eval_time, last_return, start_iteration = 0, 0, 0, 0.0, None, 0
     start_time, stop_requested, saved_step = time.time(), False, None  # saved_step: the checkpoint's step
     compiled, compile_time = [], 0.0  # --compile: the compiled functions; seconds compiling before a --resume
@@ -475,6 +477,8 @@ if __name__ == "__main__":
         train_envs = [envs.make_env(args.env_id, args.drift, args.severity, args.seed + i, **env_kwargs)
                       for i in range(args.num_envs)]
         eval_env = envs.make_env(args.env_id, args.drift, args.severity, args.seed + 100, **env_kwargs)
+        eval_copies = [envs.make_env(args.env_id, args.drift, args.severity, args.seed + 100, **env_kwargs)
+                       for _ in range(args.eval_episodes)]  # eval_env's episodes, stepped side by side
         obs_dim, act_dim = train_envs[0].observation_space.shape[0], train_envs[0].action_space.shape[0]
         # the run's one drift clock: a copy of env 0's process (seed args.seed, as in td3.py's training env); every
         # env is held at its value, so the envs' own clocks stand still
@@ -494,14 +498,14 @@ if __name__ == "__main__":
 
         def policy(obs):  # evaluation: the mean action, observations normalised with the frozen statistics
             with torch.no_grad():
-                x = torch.as_tensor(obs_rms.normalize(obs[None], args.obs_clip), device=device)
-                return agent.actor_mean(x).clamp(-1.0, 1.0).cpu().numpy()[0]
+                x = torch.as_tensor(obs_rms.normalize(obs, args.obs_clip), device=device)
+                return agent.actor_mean(x).clamp(-1.0, 1.0).cpu().numpy()
 
         def evaluation():
             """Evaluate at the training envs' current mass scale, log it; returns the seconds it took."""
             eval_start = time.time()
             envs.match_drift(eval_env, train_envs[0])
-            eval_returns.append(evaluate(policy, eval_env, args.eval_episodes))
+            eval_returns.append(evaluate(policy, eval_env, eval_copies))
             eval_steps.append(global_step)
             writer.add_scalar("eval/episodic_return", eval_returns[-1], global_step)
             writer.add_scalar("eval/auc", float(np.trapezoid(eval_returns, eval_steps)), global_step)
@@ -695,7 +699,7 @@ if __name__ == "__main__":
             eval_physics_errors=eval_env.unwrapped.physics_errors if eval_env else 0,
             eval_steps=eval_steps, eval_returns=eval_returns, args=dataclasses.asdict(args)))
         writer.close()
-        for opened in (*train_envs, eval_env):
+        for opened in (*train_envs, eval_env, *eval_copies):
             if opened is not None:
                 opened.close()
     if status == "interrupted":

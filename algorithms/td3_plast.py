@@ -381,16 +381,17 @@ def soft_update(net, target, tau):
         torch._foreach_lerp_(list(target.parameters()), list(net.parameters()), tau)
 
 
-def evaluate(policy, eval_env, episodes):
-    """Mean return of `episodes` deterministic episodes (the eval env is held at the training drift)."""
-    returns = []
-    for _ in range(episodes):
-        obs, _ = eval_env.reset()
-        done, episode_return = False, 0.0
-        while not done:
-            obs, reward, terminated, truncated, _ = eval_env.step(policy(obs))
-            done, episode_return = terminated or truncated, episode_return + reward
-        returns.append(episode_return)
+def evaluate(policy, eval_env, copies):
+    """Mean return of one deterministic episode in each of `copies`, started as eval_env would start them one after
+    another (held at the training drift) and stepped side by side: one batched policy forward a step."""
+    obs, returns = envs.start_episodes(eval_env, copies), np.zeros(len(copies))
+    running = np.ones(len(copies), bool)
+    while running.any():
+        actions = policy(obs)  # every row, finished or not: the batch, and so its rounding, stays the same
+        for i in np.flatnonzero(running):
+            obs[i], reward, terminated, truncated, _ = copies[i].step(actions[i])
+            returns[i], running[i] = returns[i] + reward, not (terminated or truncated)
+    envs.end_episodes(eval_env, copies)
     return float(np.mean(returns))
 
 
@@ -475,6 +476,7 @@ if __name__ == "__main__":
     device = torch.device("cuda" if torch.cuda.is_available() and args.cuda else "cpu")
 
     eval_steps, eval_returns, losses, status, error, env, eval_env = [], [], {}, "ok", None, None, None
+    eval_copies = []  # built with the eval env
     global_step, n_updates, actor_loss, eval_time, last_return, start_step = 0, 0, None, 0.0, None, 0
     start_time, stop_requested, saved_step = time.time(), False, None  # saved_step: the checkpoint's step
     compiled, compile_time = [], 0.0  # --compile: the compiled functions; seconds compiling before a --resume
@@ -493,6 +495,8 @@ if __name__ == "__main__":
             env_kwargs["period"] = args.drift_period
         env = envs.make_env(args.env_id, args.drift, args.severity, args.seed, **env_kwargs)
         eval_env = envs.make_env(args.env_id, args.drift, args.severity, args.seed + 100, **env_kwargs)
+        eval_copies = [envs.make_env(args.env_id, args.drift, args.severity, args.seed + 100, **env_kwargs)
+                       for _ in range(args.eval_episodes)]  # eval_env's episodes, stepped side by side
         env.action_space.seed(args.seed)
         obs_dim, act_dim = env.observation_space.shape[0], env.action_space.shape[0]
 
@@ -515,7 +519,7 @@ if __name__ == "__main__":
 
         def policy(obs):
             with torch.no_grad():
-                return actor(torch.as_tensor(obs, device=device)[None]).cpu().numpy()[0]
+                return actor(torch.as_tensor(obs, device=device)).cpu().numpy()  # a batch of observations
 
         sizes = [f"hidden {args.hidden_dim}", f"batch {args.batch_size}"]
         print(f"{args.exp_name}: {args.env_id}, drift {args.drift} ({args.severity}), seed {args.seed}, "
@@ -613,7 +617,7 @@ if __name__ == "__main__":
             if global_step % args.eval_frequency == 0 or global_step == args.total_timesteps:
                 eval_start = time.time()
                 envs.match_drift(eval_env, env)
-                eval_returns.append(evaluate(policy, eval_env, args.eval_episodes))
+                eval_returns.append(evaluate(policy, eval_env, eval_copies))
                 eval_steps.append(global_step)
                 writer.add_scalar("eval/episodic_return", eval_returns[-1], global_step)
                 writer.add_scalar("eval/auc", float(np.trapezoid(eval_returns, eval_steps)), global_step)
@@ -667,7 +671,7 @@ if __name__ == "__main__":
             eval_physics_errors=eval_env.unwrapped.physics_errors if eval_env else 0,
             eval_steps=eval_steps, eval_returns=eval_returns, args=dataclasses.asdict(args)))
         writer.close()
-        for opened in (env, eval_env):
+        for opened in (env, eval_env, *eval_copies):
             if opened is not None:
                 opened.close()
     if status == "interrupted":
