@@ -230,8 +230,9 @@ def test_soft_update_moves_the_target_one_percent_towards_the_online_net(script)
 def test_actor_and_target_critic_update_at_every_update(script, tmp_path, monkeypatch):
     """No delay: run in-process for 60 updates; the critic and the actor each take one Adam step per update and the
     target critic one soft update (tau = 0.01) per update."""
-    original, soft = torch.Tensor.lerp_, []
-    monkeypatch.setattr(torch.Tensor, "lerp_", lambda t, end, weight: soft.append(weight) or original(t, end, weight))
+    original, soft = torch._foreach_lerp_, []
+    monkeypatch.setattr(torch, "_foreach_lerp_", lambda targets, nets, weight: soft.append((weight, len(targets)))
+                        or original(targets, nets, weight))
     monkeypatch.setattr(sys, "argv", [script, "--env-id", "cheetah", "--total-timesteps", "620", "--learning-starts",
                                       "500", "--batch-size", "8", "--hidden-dim", "8", "--buffer-size", "1000",
                                       "--eval-frequency", "1000", "--eval-episodes", "1", "--checkpoint-frequency",
@@ -239,7 +240,7 @@ def test_actor_and_target_critic_update_at_every_update(script, tmp_path, monkey
     run = runpy.run_path(str(ROOT / "algorithms" / f"{script}.py"), run_name="__main__")
     assert run["n_updates"] == 60
     target = run["qf_target"] if "qf_target" in run else run["target_heads"]
-    assert soft.count(0.01) == 60 * len(list(target.parameters()))  # one soft update per update
+    assert soft == [(0.01, len(list(target.parameters())))] * 60  # one soft update of the whole target per update
     for net, opt in ((run["actor"], run["actor_optimizer"]), (run.get("qf", run.get("sf")), run["q_optimizer"])):
         assert int(opt.state[next(net.parameters())]["step"]) == 60  # one Adam step per update
 

@@ -51,7 +51,8 @@ PPO_ARGS = ["--env-id", "cheetah", "--num-envs", "2", "--num-steps", "128", "--n
 # names whose values legitimately differ between a resumed run and the uninterrupted one: wall-clock timings,
 # the loaded checkpoint and where the loop started, the TensorBoard writer and the progress line
 NOT_STATE = {"checkpoint", "start_step", "start_iteration", "start_time", "elapsed", "rng", "eval_time", "eval_start",
-             "compile_time", "not_training", "sps", "tic", "writer", "progress", "wall_time", "compiling", "estimate"}
+             "compile_time", "not_training", "sps", "tic", "writer", "progress", "wall_time", "compiling", "estimate",
+             "eval_copies"}  # scratch envs: each evaluation loads them from eval_env (envs.start_episodes)
 # PPO's rollout storage, overwritten before it is read in each iteration, and names set at the top of each
 # iteration (lr) or left over from the resume's replay of the running episodes (action, _): not state
 ROLLOUT = {"obs", "actions", "logprobs", "rewards", "terminated", "truncated", "values", "final_values", "lr",
