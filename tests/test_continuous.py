@@ -1,7 +1,8 @@
 """Tests of the continuous-control scripts: algorithms/td3.py, td3_sc.py, sf.py, sf_sc.py (docs/continuous.md).
 
-The update functions are checked against hand computations in-process (seconds); the scripts then run as a user
-runs them (`python algorithms/X.py ...`, cwd = repo root, no PYTHONPATH) at tiny sizes, marked slow, with the runs
+The update functions and the networks are checked against hand computations in-process (seconds), in every
+script that has them (the TD3 and SF families, each sibling's own mechanism made a no-op); the scripts then run
+as a user runs them (`python algorithms/X.py ...`, cwd = repo root, no PYTHONPATH) at tiny sizes, marked slow, with the runs
 shared by the checks through a module-level cache.
 """
 import copy
@@ -19,12 +20,13 @@ import torch
 import torch.nn.functional as F
 from consolidation import Consolidation
 from inprocess import Script, until_the_loop
-from util import (ROOT, SAME_RUN_KEYS, assert_same_run, load_script, run_dirs, run_script, scalars,
-                  start_script, summary, wait_for)
+from util import (ROOT, SAME_RUN_KEYS, SF_FAMILY, TD3_FAMILY, as_base, assert_same_run, layers_by_hand, load_script,
+                  run_dirs, run_script, scalars, sf_side, start_script, summary, wait_for, with_recall)
 
 pytestmark = pytest.mark.usefixtures("one_thread")  # tests/conftest.py: the in-process runs, 5-10x faster loaded
 
 SCRIPTS = ("td3", "td3_sc", "sf", "sf_sc")
+CONTINUOUS = (*TD3_FAMILY, *SF_FAMILY)
 # each script's smoke run under another drift kind (each drift process is checked in tests/test_envs.py)
 DRIFT_OF = {"td3": "ou", "td3_sc": "nonperiodic", "sf": "none", "sf_sc": "periodic"}
 K = 9
@@ -50,6 +52,18 @@ def sf():
     return load_script("sf")
 
 
+@pytest.fixture(scope="module", params=TD3_FAMILY)
+def td3_like(request):
+    """Each script with TD3's critic, actor and update functions."""
+    return load_script(request.param)
+
+
+@pytest.fixture(scope="module", params=SF_FAMILY)
+def sf_like(request):
+    """Each script with SF's network, actor and update functions."""
+    return load_script(request.param)
+
+
 def batch(obs_dim=3, act_dim=2, n=6, seed=0):
     g = torch.Generator().manual_seed(seed)
     return dict(obs=torch.randn(n, obs_dim, generator=g), actions=torch.rand(n, act_dim, generator=g) * 2 - 1,
@@ -68,6 +82,14 @@ def assert_same(a, b):
         torch.testing.assert_close(x, y, rtol=0, atol=0)
 
 
+def assert_close_params(a, b):
+    """A script's step against the hand computation's: a few ulps apart at most (the two may order the same sums
+    differently); a wrong loss moves Adam's first step by ~lr."""
+    assert len(a) == len(b)
+    for x, y in zip(a, b):
+        torch.testing.assert_close(x, y, rtol=1e-6, atol=1e-7)
+
+
 def assert_changed(before, after):
     assert any(not torch.equal(x, y) for x, y in zip(before, after))
 
@@ -84,19 +106,18 @@ def td3_nets(module, seed=0):
     return actor, qf, copy.deepcopy(qf)
 
 
+TRUNK, HEAD = ("linear", "layernorm", "tanh"), ("linear", "relu", "linear")  # Yarats et al. 2021's layers
+
+
 def actor_by_hand(actor, x):
     """tanh(L3 relu(L2 tanh(LayerNorm(L1 x)))), from the modules' parameters."""
-    (l1, ln, _), (l2, _, l3) = actor.trunk, actor.policy
-    h = torch.tanh(F.layer_norm(F.linear(x, l1.weight, l1.bias), (len(ln.weight),), ln.weight, ln.bias))
-    return torch.tanh(F.linear(F.relu(F.linear(h, l2.weight, l2.bias)), l3.weight, l3.bias))
+    return torch.tanh(layers_by_hand(actor.policy, HEAD, layers_by_hand(actor.trunk, TRUNK, x)))
 
 
 def critic_by_hand(qf, x, a):
     """(Q_1, Q_2): one trunk tanh(LayerNorm(L [x, a])), each head L2 relu(L1 h)."""
-    l0, ln, _ = qf.trunk
-    h = torch.tanh(F.layer_norm(F.linear(torch.cat([x, a], 1), l0.weight, l0.bias), (len(ln.weight),), ln.weight,
-                                ln.bias))
-    return [F.linear(F.relu(F.linear(h, l1.weight, l1.bias)), l2.weight, l2.bias)[:, 0] for l1, _, l2 in qf.heads]
+    h = layers_by_hand(qf.trunk, TRUNK, torch.cat([x, a], 1))
+    return [layers_by_hand(head, HEAD, h)[:, 0] for head in qf.heads]
 
 
 def clipped_sample_by_hand(mean, std, clip, seed):
@@ -148,7 +169,33 @@ def test_evaluation_takes_the_mean_and_exploration_samples(td3):
         assert "TruncatedNormal(mean, args.stddev).sample()" in acting, script  # exploration: unclipped sample
 
 
-def test_td3_target_is_the_min_of_the_target_heads_at_a_clipped_sample_of_the_live_actor(td3):
+@pytest.mark.parametrize("script", CONTINUOUS)
+def test_the_networks_compute_their_layers_in_the_documented_order(script):
+    """Every continuous script's actor (and TD3's critic, trunk and heads; SF's feature-task net and SF heads) on
+    random inputs, against the layers applied by hand in their order: Linear -> LayerNorm -> Tanh trunks (a Tanh
+    before the LayerNorm fails), Linear -> ReLU -> Linear heads."""
+    module = load_script(script)
+    torch.manual_seed(0)
+    x, a, w = torch.randn(5, 3), torch.rand(5, 2) * 2 - 1, torch.randn(4)
+    nets = (sf_nets(module) if script.startswith("sf") else td3_nets(module))[:2]
+    with torch.no_grad():
+        for m in (m for net in nets for m in net.modules() if isinstance(m, torch.nn.LayerNorm)):
+            m.weight.normal_(), m.bias.normal_()  # LayerNorm's affine away from (1, 0), whatever the init
+        actor, inputs = nets[0], torch.cat([x, w.expand(5, -1)], 1) if script.startswith("sf") else x
+        torch.testing.assert_close(actor.trunk(inputs), layers_by_hand(actor.trunk, TRUNK, inputs))
+        torch.testing.assert_close(actor(inputs), actor_by_hand(actor, inputs))
+        if script.startswith("td3"):
+            qf, xa = nets[1], torch.cat([x, a], 1)
+            torch.testing.assert_close(qf.trunk(xa), layers_by_hand(qf.trunk, TRUNK, xa))
+            torch.testing.assert_close(list(qf(x, a)), critic_by_hand(qf, x, a))
+        else:
+            net, xwa = nets[1], torch.cat([x, F.normalize(w, dim=0).expand(5, -1), a], 1)
+            torch.testing.assert_close(net.feature_task(xwa), layers_by_hand(net.feature_task, FEATURES, xwa))
+            torch.testing.assert_close(list(net(x, a, w)), sf_by_hand(net, x, a, w))
+
+
+def test_td3_target_is_the_min_of_the_target_heads_at_a_clipped_sample_of_the_live_actor(td3_like):
+    td3 = td3_like
     actor, qf, qf_target = td3_nets(td3)
     disagree(qf_target)
     data = batch()
@@ -165,13 +212,15 @@ def test_td3_target_is_the_min_of_the_target_heads_at_a_clipped_sample_of_the_li
     assert not torch.allclose(td3.td_target(data, actor, qf, 0.5, 0.3), y)
 
 
-def test_td3_critic_update_is_one_adam_step_on_mse_q1_plus_mse_q2_and_touches_only_the_critic(td3):
+def test_td3_critic_update_is_one_adam_step_on_mse_q1_plus_mse_q2_and_touches_only_the_critic(td3_like):
+    td3 = td3_like
     actor, qf, _ = td3_nets(td3)
     disagree(qf)
     ref, actor_before = copy.deepcopy(qf), params(actor)
+    extra = as_base(td3, "update_critics", qf)
     opt, ref_opt = torch.optim.Adam(qf.parameters(), lr=1e-2), torch.optim.Adam(ref.parameters(), lr=1e-2)
     data, y = batch(), torch.randn(6)
-    q1, loss1, loss2 = td3.update_critics(data, y, qf, opt)
+    q1, loss1, loss2 = td3.update_critics(data, y, qf, opt, *extra)
     r1, r2 = critic_by_hand(ref, data["obs"], data["actions"])
     torch.testing.assert_close(loss1, ((r1 - y) ** 2).mean())  # the authors' mse: no factor 0.5
     torch.testing.assert_close(loss2, ((r2 - y) ** 2).mean())
@@ -179,11 +228,13 @@ def test_td3_critic_update_is_one_adam_step_on_mse_q1_plus_mse_q2_and_touches_on
     ref_opt.zero_grad()
     (((r1 - y) ** 2).mean() + ((r2 - y) ** 2).mean()).backward()
     ref_opt.step()
-    assert_same(params(qf), params(ref))
+    assert_close_params(params(qf), params(ref))
     assert_same(params(actor), actor_before)
 
 
-def test_td3_actor_update_ascends_min_q_at_a_clipped_sample_and_steps_only_the_actor(td3):
+def test_td3_actor_update_ascends_min_q_at_a_clipped_sample_and_steps_only_the_actor(td3_like):
+    """The heads disagree, each the smaller one on some rows: an actor loss on Q_1 alone (or on the max) fails."""
+    td3 = td3_like
     actor, qf, _ = td3_nets(td3)
     disagree(qf)
     ref_actor, critic_before = copy.deepcopy(actor), params(qf)
@@ -201,11 +252,8 @@ def test_td3_actor_update_ascends_min_q_at_a_clipped_sample_and_steps_only_the_a
     ref_opt.zero_grad()
     ref_loss.backward()
     ref_opt.step()
-    assert_same(params(actor), params(ref_actor))
+    assert_close_params(params(actor), params(ref_actor))
     assert_same(params(qf), critic_before)
-
-
-CONTINUOUS = ("td3", "td3_sc", "td3_ewc", "td3_cbp", "td3_plast", "sf", "sf_sc", "sf_ewc", "sf_sc_xattn")
 
 
 @pytest.mark.parametrize("script", CONTINUOUS)
@@ -267,48 +315,72 @@ def test_td3_sc_critic_update_is_the_gradient_step_then_the_chain_step():
 # ---------------------------------------------------------------------------------------------------------------
 # SF's updates, by hand
 # ---------------------------------------------------------------------------------------------------------------
+FEATURES, SF_HEAD = (*TRUNK, "linear"), ("linear", "relu", "linear", "relu", "linear")
+
+
 def sf_nets(module, seed=0):
     torch.manual_seed(seed)
-    actor, net = module.Actor(3 + 4, 2, 8), module.SFNetwork(3, 2, 4, 8)
+    actor, net = module.Actor(3 + 4, 2, 8), with_recall(module, module.SFNetwork(3, 2, 4, 8), 4)
     w = torch.nn.Parameter(torch.randn(4))
     return actor, net, w, copy.deepcopy(net.heads)
 
 
-def test_sf_target_is_the_clipped_double_q_of_the_target_heads_on_the_live_features(sf):
+def sf_by_hand(net, x, a, w, heads=None):
+    """(Q_1, Q_2), Q_i = psi_i(h)^T w (Eq. 2): h = L2 tanh(LayerNorm(L1 [x, w/|w|, a])), psi_i = L5 relu(L4 relu(L3
+    h)), from the modules' parameters (the cross-attention scripts' recall left out: at gain 0 it adds nothing)."""
+    h = layers_by_hand(net.feature_task, FEATURES, torch.cat([x, (w / w.norm()).expand(len(x), -1), a], 1))
+    return [layers_by_hand(head, SF_HEAD, h) @ w for head in (heads or net.heads)]
+
+
+@torch.no_grad()
+def each_head_smaller_somewhere(net, heads, x, a, w):
+    """Shift psi_2's last bias along w by the median of Q_2 - Q_1 at (x, a): each head is the smaller on some rows."""
+    q1, q2 = sf_by_hand(net, x, a, w, heads)
+    heads[1][-1].bias.sub_((q2 - q1).median() * w / w.norm() ** 2)
+
+
+def test_sf_target_is_the_clipped_double_q_of_the_target_heads_on_the_live_features(sf_like):
+    sf = sf_like
     actor, net, w, target_heads = sf_nets(sf)
     for p in target_heads[1].parameters():
         p.data.mul_(3.0)
-    data = batch()
-    torch.manual_seed(1)
-    y = sf.td_target(data, actor, net, target_heads, w.detach(), 0.5, 0.3)
-    w_unit = w.detach() / w.detach().norm()
+    data, w_unit = batch(), w.detach() / w.detach().norm()
     with torch.no_grad():  # a clipped sample of the live actor at [s', w/|w|] (no target actor)
         mean = actor_by_hand(actor, torch.cat([data["next_obs"], w_unit.expand(6, -1)], 1))
         a_next = clipped_sample_by_hand(mean, 0.5, 0.3, seed=1)
-    h = net.feature_task(torch.cat([data["next_obs"], w_unit.expand(6, -1), a_next], 1))  # live feature net
-    q1, q2 = target_heads[0](h) @ w.detach(), target_heads[1](h) @ w.detach()  # Q = psi^T w (Eq. 2)
+    each_head_smaller_somewhere(net, target_heads, data["next_obs"], a_next, w.detach())
+    torch.manual_seed(1)
+    y = sf.td_target(data, actor, net, target_heads, w.detach(), 0.5, 0.3)
+    with torch.no_grad():
+        q1, q2 = sf_by_hand(net, data["next_obs"], a_next, w.detach(), target_heads)  # the live feature net
+    assert (q1 < q2).any() and (q2 < q1).any()
     torch.testing.assert_close(y, data["returns"] + data["discounts"] * torch.minimum(q1, q2))
 
 
-def test_sf_psi_update_trains_the_sf_side_only(sf):
+def test_sf_psi_update_trains_the_sf_side_only(sf_like):
     """L_psi (Eq. 6) steps the feature-task net and the heads; w and the actor are constants there."""
+    sf = sf_like
     actor, net, w, *_ = sf_nets(sf)
+    with torch.no_grad():  # the two heads disagree
+        for p in net.heads[1].parameters():
+            p.mul_(3.0)
     ref, w_before, actor_before = copy.deepcopy(net), w.detach().clone(), params(actor)
-    opt, ref_opt = torch.optim.Adam(net.parameters(), lr=1e-2), torch.optim.Adam(ref.parameters(), lr=1e-2)
+    opt, ref_opt = torch.optim.Adam(sf_side(net), lr=1e-2), torch.optim.Adam(sf_side(ref), lr=1e-2)
     data, y = batch(), torch.randn(6)
-    _, loss1, _ = sf.update_sf(data, y, net, w, opt)
-    q1, q2 = ref(data["obs"], data["actions"], w.detach())
+    _, loss1, _ = sf.update_sf(data, y, net, w, opt, *as_base(sf, "update_sf", net))
+    q1, q2 = sf_by_hand(ref, data["obs"], data["actions"], w.detach())
     torch.testing.assert_close(loss1, 0.5 * ((q1 - y) ** 2).mean())
     ref_opt.zero_grad()
-    (0.5 * F.mse_loss(q1, y) + 0.5 * F.mse_loss(q2, y)).backward()
+    (0.5 * ((q1 - y) ** 2).mean() + 0.5 * ((q2 - y) ** 2).mean()).backward()
     ref_opt.step()
-    assert_same(params(net), params(ref))
+    assert_close_params(sf_side(net), sf_side(ref))
     assert w.grad is None and torch.equal(w.detach(), w_before)
     assert_same(params(actor), actor_before)
 
 
-def test_sf_reward_loss_trains_only_w_through_stop_gradient_features(sf):
+def test_sf_reward_loss_trains_only_w_through_stop_gradient_features(sf_like):
     """L_w (Eq. 5) = 0.5 (r_{t+1} - phi_bar(s_{t+1}, pi(s_{t+1}))^T w)^2: no gradient reaches phi or the actor."""
+    sf = sf_like
     actor, net, w, *_ = sf_nets(sf)
     before = params(net, actor)
     w_ref = torch.nn.Parameter(w.detach().clone())
@@ -316,8 +388,9 @@ def test_sf_reward_loss_trains_only_w_through_stop_gradient_features(sf):
     data = batch()
     loss = sf.update_w(data, net, actor, w, opt)
     s1, w_unit = data["next_obs_1"], w_ref.detach() / w_ref.detach().norm()
-    a1 = actor(torch.cat([s1, w_unit.expand(6, -1)], 1))
-    phi = F.normalize(net.feature_task(torch.cat([s1, w_unit.expand(6, -1), a1], 1)), dim=1).detach()
+    a1 = actor_by_hand(actor, torch.cat([s1, w_unit.expand(6, -1)], 1))
+    h = layers_by_hand(net.feature_task, FEATURES, torch.cat([s1, w_unit.expand(6, -1), a1], 1))
+    phi = F.normalize(h, dim=1).detach()
     ref_loss = 0.5 * ((data["rewards"] - phi @ w_ref) ** 2).mean()
     torch.testing.assert_close(loss, ref_loss.detach())
     ref_opt.zero_grad()
@@ -328,30 +401,28 @@ def test_sf_reward_loss_trains_only_w_through_stop_gradient_features(sf):
     assert_same(params(net, actor), before)
 
 
-def test_sf_actor_update_ascends_min_q_at_a_clipped_sample_and_steps_only_the_actor(sf):
+def test_sf_actor_update_ascends_min_q_at_a_clipped_sample_and_steps_only_the_actor(sf_like):
+    """The heads disagree, each the smaller one on some rows: an actor loss on Q_1 alone (or on the max) fails."""
+    sf = sf_like
     actor, net, w, *_ = sf_nets(sf)
     data, w_unit = batch(), w.detach() / w.detach().norm()
     mean = actor_by_hand(actor, torch.cat([data["obs"], w_unit.expand(6, -1)], 1))
     a = mean + (clipped_sample_by_hand(mean.detach(), 0.5, 0.3, seed=2) - mean).detach()  # straight-through
-    h = net.feature_task(torch.cat([data["obs"], w_unit.expand(6, -1), a], 1))
-    with torch.no_grad():  # shift psi_2 along w so that each head is the smaller one on some rows
-        gap = (net.heads[1](h) @ w - net.heads[0](h) @ w).median()
-        net.heads[1][-1].bias.sub_(gap * w / w.norm() ** 2)
+    each_head_smaller_somewhere(net, net.heads, data["obs"], a, w.detach())
     ref_actor, sf_before = copy.deepcopy(actor), params(net)
     opt, ref_opt = torch.optim.Adam(actor.parameters(), lr=1e-2), torch.optim.Adam(ref_actor.parameters(), lr=1e-2)
     torch.manual_seed(2)
     loss = sf.update_actor(data, actor, net, w, 0.5, 0.3, opt)
     mean = actor_by_hand(ref_actor, torch.cat([data["obs"], w_unit.expand(6, -1)], 1))
     a = mean + (clipped_sample_by_hand(mean.detach(), 0.5, 0.3, seed=2) - mean).detach()
-    h = net.feature_task(torch.cat([data["obs"], w_unit.expand(6, -1), a], 1))
-    q1, q2 = net.heads[0](h) @ w.detach(), net.heads[1](h) @ w.detach()
+    q1, q2 = sf_by_hand(net, data["obs"], a, w.detach())
     assert (q1 < q2).any() and (q2 < q1).any()
     ref_loss = -torch.minimum(q1, q2).mean()
     torch.testing.assert_close(loss, ref_loss.detach())
     ref_opt.zero_grad()
     ref_loss.backward()
     ref_opt.step()
-    assert_same(params(actor), params(ref_actor))
+    assert_close_params(params(actor), params(ref_actor))
     assert_same(params(net), sf_before)
     assert w.grad is None
 
@@ -374,9 +445,10 @@ def test_sf_sc_psi_update_is_the_gradient_step_then_the_chain_step():
     torch.testing.assert_close(cons.rows(), ref_cons.rows(), rtol=0, atol=0)
 
 
-def test_q_is_psi_dot_w(sf):
+def test_q_is_psi_dot_w(sf_like):
+    sf = sf_like
     torch.manual_seed(0)
-    net = sf.SFNetwork(obs_dim=5, act_dim=2, feature_dim=10, hidden_dim=16)
+    net = with_recall(sf, sf.SFNetwork(obs_dim=5, act_dim=2, feature_dim=10, hidden_dim=16), 10)
     x, a, w = torch.randn(4, 5), torch.rand(4, 2) * 2 - 1, torch.randn(10)
     q1, q2 = net(x, a, w)
     h = net.feature_task(torch.cat([x, (w / w.norm()).expand(4, -1), a], 1))

@@ -1,12 +1,26 @@
-"""What the test files share: import an algorithm script, run one as a user would, read its TensorBoard scalars."""
+"""What the test files share: import an algorithm script, run one as a user would, read its TensorBoard scalars;
+the script families whose update functions and networks are checked by hand in every member, and what makes a
+member's function its base's."""
 import importlib.util
+import inspect
 import json
 import os
 import subprocess
 import sys
 from pathlib import Path
 
+import torch
+import torch.nn as nn
+import torch.nn.functional as F
+
 ROOT = Path(__file__).resolve().parent.parent
+
+# every script that has the base's update functions and networks (the base first): a bug made the same way in a
+# base and its siblings, as these scripts are edited, must fail in each of them
+TD3_FAMILY = ("td3", "td3_sc", "td3_ewc", "td3_cbp", "td3_plast")
+SF_FAMILY = ("sf", "sf_sc", "sf_ewc", "sf_sc_xattn")
+DQN_FAMILY = ("dqn", "dqn_sc", "dqn_ewc", "dqn_cbp", "dqn_plast")
+DQN_SF_FAMILY = ("dqn_sf", "dqn_sf_sc", "dqn_sf_ewc", "dqn_sf_sc_xattn")
 
 # the opening of the stand-in scripts that tests/test_experiments.py and tests/test_slurm.py sweep: the flags that
 # experiments/sweep.py passes a script (the rest of each stand-in follows)
@@ -102,3 +116,49 @@ def assert_same_run(run_dir, reference, keys=SAME_RUN_KEYS, curves=None):
         curves = [tag for tag in tags_b if tag != "charts/SPS"]
     for tag in curves:
         assert tags_a[tag] == tags_b[tag], tag
+
+
+def layers_by_hand(seq, layers, x):
+    """`x` through the nn.Sequential `seq`, computed from its Linear and LayerNorm parameters in the order `layers`
+    names ("linear", "layernorm", "tanh", "relu"): equal to seq(x) only if seq applies them in that order."""
+    weighted = iter([m for m in seq if isinstance(m, (nn.Linear, nn.LayerNorm))])
+    for layer in layers:
+        if layer in ("linear", "layernorm"):
+            m = next(weighted)
+            assert isinstance(m, nn.Linear if layer == "linear" else nn.LayerNorm), (layer, m)
+            x = (F.linear(x, m.weight, m.bias) if layer == "linear"
+                 else F.layer_norm(x, m.normalized_shape, m.weight, m.bias, m.eps))
+        else:
+            x = {"tanh": torch.tanh, "relu": F.relu}[layer](x)
+    assert next(weighted, None) is None, f"{seq} has more layers than {layers}"
+    return x
+
+
+def sf_side(net):
+    """The parameters of a network without a cross-attention recall's (W_q, W_k, W_v, the gain)."""
+    return [p for name, p in net.named_parameters() if not name.startswith("recall.")]
+
+
+def with_recall(module, net, feature_dim):
+    """A cross-attention script's network needs its recall: one with gain 0 (psi_recalled = psi, bit for bit:
+    tests/test_xattn.py) on a chain without backflow. Other scripts' networks are returned as they are."""
+    if hasattr(module, "Recall"):
+        from consolidation import Consolidation
+
+        net.recall = module.Recall(net, Consolidation(sf_side(net), 3, backflow=False), feature_dim, 3, 0.0, 1.0)
+    return net
+
+
+def as_base(module, fn, net):
+    """The extra arguments of a sibling's update function `fn` (after its base's) that make it its base's on `net`:
+    a chain whose u_1 moves by the gradient step alone (no backflow; the chain step itself:
+    tests/test_consolidation.py), an online EWC with no Fisher yet and none due (a zero penalty)."""
+    names, extra = inspect.signature(getattr(module, fn)).parameters, []
+    if "consolidation" in names:
+        from consolidation import Consolidation
+
+        extra.append(net.recall.consolidation if hasattr(net, "recall") else
+                     Consolidation(sf_side(net), 3, backflow=False))
+    if "ewc" in names:
+        extra += [module.EWC(sf_side(net), 1.0, 10**9, 0.5), 1]
+    return extra
