@@ -2,8 +2,8 @@
 
 The update functions and the networks are checked against hand computations in-process (seconds), in every
 script that has them (the TD3 and SF families, each sibling's own mechanism made a no-op); the scripts then run
-as a user runs them (`python algorithms/X.py ...`, cwd = repo root, no PYTHONPATH) at tiny sizes, marked slow, with the runs
-shared by the checks through a module-level cache.
+as a user runs them (`python algorithms/X.py ...`, cwd = repo root, no PYTHONPATH) at tiny sizes, marked slow,
+with the runs shared by the checks through a module-level cache.
 """
 import copy
 import inspect

@@ -3,10 +3,11 @@
 The pixel replay memory (each frame stored once, n-step returns computed at sampling) is checked against an
 independent reference built from the episode log, across terminal and truncated episode ends and the circular
 wrap; each update (the double-Q target, which parameters each loss trains, the order of the gradient step and
-the consolidation step) against a hand computation on tiny networks; the metrics on hand-made evaluation
-histories. The `slow` tests run the scripts as a user runs them (`python algorithms/X.py ...`, no PYTHONPATH)
-at tiny sizes: smoke runs, resume after SIGKILL and after Ctrl-C (each against an uninterrupted run with the same
-seed: determinism too), --save-model, bad input.
+the consolidation step) and each network against a hand computation on tiny networks, in every script that has
+them (the DQN and four-rooms SF families, each sibling's own mechanism made a no-op); the metrics on hand-made
+evaluation histories. The `slow` tests run the scripts as a user runs them (`python algorithms/X.py ...`, no
+PYTHONPATH) at tiny sizes: smoke runs, resume after SIGKILL and after Ctrl-C (each against an uninterrupted run
+with the same seed: determinism too), --save-model, bad input.
 """
 import collections
 import copy
@@ -25,7 +26,8 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 from inprocess import Script, until_the_loop
-from util import assert_same_run, load_script, run_dirs, run_script, scalars, start_script, summary, wait_for
+from util import (DQN_FAMILY, DQN_SF_FAMILY, as_base, assert_same_run, layers_by_hand, load_script, run_dirs,
+                  run_script, scalars, sf_side, start_script, summary, wait_for, with_recall)
 
 import envs
 from consolidation import Consolidation
@@ -44,6 +46,18 @@ def dqn():
 @pytest.fixture(scope="module")
 def dqn_sf():
     return load_script("dqn_sf")
+
+
+@pytest.fixture(scope="module", params=DQN_FAMILY)
+def dqn_like(request):
+    """Each script with DQN's Q network and update functions."""
+    return load_script(request.param)
+
+
+@pytest.fixture(scope="module", params=DQN_SF_FAMILY)
+def dqn_sf_like(request):
+    """Each script with the four-rooms SF network and update functions."""
+    return load_script(request.param)
 # ----------------------------------------------------------------------------------------------------------
 # Replay memory
 # ----------------------------------------------------------------------------------------------------------
@@ -309,7 +323,7 @@ def perturbed(net, seed):
     target = copy.deepcopy(net)
     g = torch.Generator().manual_seed(seed)
     with torch.no_grad():
-        for p in target.parameters():
+        for p in sf_side(target):  # a recall's gain stays 0
             p.add_(torch.randn(p.shape, generator=g) * 0.3)
     return target
 
@@ -321,7 +335,50 @@ def tiny_q(module):
 
 def tiny_sf(module):
     torch.manual_seed(0)
-    return module.SFNetwork(OBS, ACTIONS, 8, 16), nn.Parameter(F.normalize(torch.rand(8), dim=0))
+    net = with_recall(module, module.SFNetwork(OBS, ACTIONS, 8, 16), 8)
+    return net, nn.Parameter(F.normalize(torch.rand(8), dim=0))
+
+
+def encoder_by_hand(encoder, x):
+    """ReLU(Linear(flatten(4 x ReLU(conv 3x3, strides 2, 1, 1, 1, padding 1)))) on pixels / 255, uint8 (B, H, W, C)
+    in, from the modules' parameters."""
+    h = x.permute(0, 3, 1, 2).float() / 255.0
+    convs = [m for m in encoder.conv if isinstance(m, nn.Conv2d)]
+    assert len(convs) == 4
+    for conv, stride in zip(convs, (2, 1, 1, 1)):
+        h = F.relu(F.conv2d(h, conv.weight, conv.bias, stride=stride, padding=1))
+    return layers_by_hand(encoder.fc, ("linear", "relu"), h.flatten(1))
+
+
+def q_by_hand(net, x):
+    """tiny_q's Q(s, .): the encoder, 2 x (Linear -> ReLU), Linear(|A|)."""
+    return layers_by_hand(net.head, ("linear", "relu") * 2 + ("linear",), encoder_by_hand(net.encoder, x))
+
+
+def psi_by_hand(net, x, w):
+    """psi(s, ., w) = L2 relu(L1 [rep(s), w]), (B, |A|, d) (the cross-attention recall left out: gain 0 adds
+    nothing)."""
+    rep = encoder_by_hand(net.encoder, x)
+    psi = layers_by_hand(net.sf_head, ("linear", "relu", "linear"), torch.cat([rep, w.expand(len(rep), -1)], 1))
+    return psi.view(len(x), ACTIONS, -1)
+
+
+@pytest.mark.parametrize("name", DQN_FAMILY + DQN_SF_FAMILY)
+def test_the_networks_compute_their_layers_in_the_documented_order(name):
+    """Every four-rooms Q and SF network on random pixels against its layers applied by hand in their order."""
+    module = load_script(name)
+    data = tiny_batch(module, 0)
+    with torch.no_grad():
+        if name in DQN_FAMILY:
+            q = tiny_q(module)
+            torch.testing.assert_close(q.encoder(data.observations), encoder_by_hand(q.encoder, data.observations))
+            torch.testing.assert_close(q(data.observations), q_by_hand(q, data.observations))
+        else:
+            net, w = tiny_sf(module)
+            torch.testing.assert_close(net.sf(data.observations, w), psi_by_hand(net, data.observations, w))
+            torch.testing.assert_close(net(data.observations, w), psi_by_hand(net, data.observations, w) @ w)
+            torch.testing.assert_close(net.features(data.observations),
+                                       F.normalize(encoder_by_hand(net.encoder, data.observations), dim=1))
 
 
 def check_double_q(target, online_q, target_q, data):
@@ -333,60 +390,64 @@ def check_double_q(target, online_q, target_q, data):
     torch.testing.assert_close(target, double_q)
 
 
-def test_dqn_td_target_is_double_q(dqn):
+def test_dqn_td_target_is_double_q(dqn_like):
+    dqn = dqn_like
     q = tiny_q(dqn)
     target_network, data = perturbed(q, 1), tiny_batch(dqn, 2)
     with torch.no_grad():
-        online_q, target_q = q(data.bootstrap_observations), target_network(data.bootstrap_observations)
+        online_q, target_q = (q_by_hand(net, data.bootstrap_observations) for net in (q, target_network))
     check_double_q(dqn.td_target(data, q, target_network), online_q, target_q, data)
 
 
-def test_dqn_sf_td_target_is_double_q_through_psi_w(dqn_sf):
+def test_dqn_sf_td_target_is_double_q_through_psi_w(dqn_sf_like):
+    dqn_sf = dqn_sf_like
     net, w = tiny_sf(dqn_sf)
     target_network, data = perturbed(net, 1), tiny_batch(dqn_sf, 2)
     with torch.no_grad():
-        online_q = torch.einsum("bad,d->ba", net.sf(data.bootstrap_observations, w), w)
-        target_q = torch.einsum("bad,d->ba", target_network.sf(data.bootstrap_observations, w), w)
+        online_q, target_q = (psi_by_hand(n, data.bootstrap_observations, w) @ w for n in (net, target_network))
     check_double_q(dqn_sf.td_target(data, net, target_network, w.detach()), online_q, target_q, data)
 
 
-def test_update_q_takes_one_step_on_half_the_squared_td_error(dqn):
+def test_update_q_takes_one_step_on_half_the_squared_td_error(dqn_like):
     """loss = 0.5 mean (y - Q(s_t, a_t))^2 (Eq. 6's convention, also what is logged); with plain SGD the step
     is -lr times the hand gradient of that loss."""
+    dqn = dqn_like
     q, data, y = tiny_q(dqn), tiny_batch(dqn, 3), torch.randn(B)
     hand = copy.deepcopy(q)
-    chosen = hand(data.observations)[torch.arange(B), data.actions]
+    chosen = q_by_hand(hand, data.observations)[torch.arange(B), data.actions]
     hand_loss = 0.5 * ((y - chosen) ** 2).mean()
     grads = torch.autograd.grad(hand_loss, list(hand.parameters()))
     before = [p.detach().clone() for p in q.parameters()]
-    old_val, td_loss = dqn.update_q(data, y, q, torch.optim.SGD(q.parameters(), lr=0.1))
+    old_val, td_loss = dqn.update_q(data, y, q, torch.optim.SGD(q.parameters(), lr=0.1), *as_base(dqn, "update_q", q))
     torch.testing.assert_close(td_loss, hand_loss.detach())
     torch.testing.assert_close(old_val, chosen.detach())
     for p, p0, g in zip(q.parameters(), before, grads):
         torch.testing.assert_close(p.detach(), p0 - 0.1 * g)
 
 
-def test_sf_losses_train_only_their_own_parameters(dqn_sf):
+def test_sf_losses_train_only_their_own_parameters(dqn_sf_like):
     """Every gradient that reaches a parameter, recorded by hooks: the SF network gets L_psi's (once; none from
     L_w, whose phi_bar is a stop-gradient) and w gets L_w's (once; none from L_psi, where w is a constant)."""
+    dqn_sf = dqn_sf_like
     net, w = tiny_sf(dqn_sf)
     data, y = tiny_batch(dqn_sf, 4), torch.randn(B)
     hand = copy.deepcopy(net)
-    chosen = hand(data.observations, w.detach())[torch.arange(B), data.actions]
-    psi_grads = torch.autograd.grad(0.5 * ((y - chosen) ** 2).mean(), list(hand.parameters()))
+    chosen = (psi_by_hand(hand, data.observations, w.detach()) @ w.detach())[torch.arange(B), data.actions]
+    psi_grads = torch.autograd.grad(0.5 * ((y - chosen) ** 2).mean(), sf_side(hand))
     seen = collections.defaultdict(list)
-    for name, p in [*net.named_parameters(), ("w", w)]:
+    named = [(n, p) for n, p in net.named_parameters() if not n.startswith("recall.")]
+    for name, p in [*named, ("w", w)]:
         p.register_hook(lambda g, name=name: seen[name].append(g.clone()))
     w0 = w.detach().clone()
 
-    dqn_sf.update_sf(data, y, net, w, torch.optim.SGD(net.parameters(), lr=0.1))
+    dqn_sf.update_sf(data, y, net, w, torch.optim.SGD(sf_side(net), lr=0.1), *as_base(dqn_sf, "update_sf", net))
     reward_loss = dqn_sf.update_w(data, net, w, torch.optim.SGD([w], lr=0.1))
 
-    for (name, _), g in zip(net.named_parameters(), psi_grads):
+    for (name, _), g in zip(named, psi_grads):
         assert len(seen[name]) == 1, f"{name} got {len(seen[name])} gradients (L_w leaks into phi?)"
         torch.testing.assert_close(seen[name][0], g)
     with torch.no_grad():  # L_w on the features of the network after its own step, w before its step
-        phi = F.normalize(net.encoder(data.next_observations), dim=1)
+        phi = F.normalize(encoder_by_hand(net.encoder, data.next_observations), dim=1)
         error = data.rewards - phi @ w0
     assert len(seen["w"]) == 1, f"w got {len(seen['w'])} gradients (L_psi leaks into w?)"
     torch.testing.assert_close(seen["w"][0], -(error[:, None] * phi).mean(0))

@@ -183,29 +183,40 @@ def test_gain_zero_gives_the_sc_scripts_q_values(name, base):
         assert torch.equal(net(data.observations, w.detach()), plain(data.observations, w.detach()))
 
 
-def test_td_loss_trains_the_attention_and_u1_also_through_d2(xc):
-    """One update_sf of the continuous script against a twin stepped by hand: W_q, W_k, W_v and the gain get
-    gradients and Adam steps; u_1's gradient is the hand recall's, with psi_1 live inside d_2 (so not the one with
-    the recall term held constant); the chain's rows carry no gradient; no backflow: u_1 is the Adam step alone."""
-    net, w, cons = build(xc)
-    twin, twin_w, twin_cons = build(xc)
+def td_loss(module, q, data, y):
+    """The script's L_psi on Q (stacked): both heads' 0.5 mse (bodies), 0.5 mse at the actions taken (four rooms)."""
+    if module.__name__.endswith(FOURROOMS):
+        return 0.5 * F.mse_loss(q[torch.arange(len(y)), data.actions], y)
+    return sum(0.5 * F.mse_loss(qi, y) for qi in q)
+
+
+@pytest.mark.parametrize("name", [CONTINUOUS, FOURROOMS])
+def test_td_loss_trains_the_attention_and_u1_also_through_d2(name):
+    """One update_sf of the script against a twin stepped by hand: W_q, W_k, W_v and the gain get gradients and
+    Adam steps; u_1's gradient is the hand recall's, with psi_1 live inside d_2 (so not the one with the recall
+    term held constant: psi_1 detached in d_2 fails); the chain's rows carry no gradient; no backflow: u_1 is the
+    Adam step alone."""
+    module = load_script(name)
+    net, w, cons = build(module, gain=10.0)  # a recall term well above the tolerance, in both families
+    twin, twin_w, twin_cons = build(module, gain=10.0)
     opt = torch.optim.Adam(list(net.parameters())[: len(cons.params)], lr=1e-2)
     opt.add_param_group({"params": list(net.recall.parameters())})
     twin_opt = torch.optim.Adam(list(twin.parameters())[: len(twin_cons.params)], lr=1e-2)
     twin_opt.add_param_group({"params": list(twin.recall.parameters())})
-    data, y = batch(), torch.randn(6)
-    xc.update_sf(data, y, net, w, opt, cons)
+    data, args = inputs(module)
+    y = torch.randn(len(args[0]), generator=torch.Generator().manual_seed(3))
+    module.update_sf(data, y, net, w, opt, cons)
 
-    sf_params, attention = twin_opt.param_groups[0]["params"], list(twin.recall.parameters())
-    q = twin(data["obs"], data["actions"], twin_w.detach())
-    psi = twin(data["obs"], data["actions"], twin_w.detach(), sfs=True)
-    held = [p @ twin_w.detach() + (qi - p @ twin_w.detach()).detach() for p, qi in zip(psi, q)]  # recall constant
-    loss = sum(0.5 * F.mse_loss(qi, y) for qi in q)
+    sf_params, attention, v = twin_opt.param_groups[0]["params"], list(twin.recall.parameters()), twin_w.detach()
+    q = twin(*args, v)
+    q = torch.stack(q) if name == CONTINUOUS else q
+    psi = twin(*args, v, sfs=True)
+    held = psi @ v + (q - psi @ v).detach()  # the recall term held constant
+    loss = td_loss(module, q, data, y)
     grads = torch.autograd.grad(loss, sf_params + attention, retain_graph=True)
-    held_grads = torch.autograd.grad(sum(0.5 * F.mse_loss(qi, y) for qi in held), sf_params, retain_graph=True)
-    by_hand, _ = hand_recall(xc, twin, twin_cons, twin_w.detach(), (data["obs"], data["actions"]), psi)
-    hand_grads = torch.autograd.grad(sum(0.5 * F.mse_loss(p @ twin_w.detach(), y) for p in by_hand),
-                                     sf_params + attention, retain_graph=True)
+    held_grads = torch.autograd.grad(td_loss(module, held, data, y), sf_params, retain_graph=True)
+    by_hand, _ = hand_recall(module, twin, twin_cons, v, args, psi)
+    hand_grads = torch.autograd.grad(td_loss(module, by_hand @ v, data, y), sf_params + attention, retain_graph=True)
     for g, h in zip(grads, hand_grads):
         torch.testing.assert_close(g, h, rtol=1e-4, atol=1e-6)
     assert max((g - h).abs().max() for g, h in zip(grads, held_grads)) > 1e-4, "no gradient into u_1 through d_2"
