@@ -76,12 +76,15 @@ class Script:
 
 def until_the_loop(name, argv, monkeypatch):
     """Run the script's set-up in this process (its arguments, envs, networks, banner and warnings) and stop at
-    the first line of its main loop, before any env step."""
-    script, line = Script(name, monkeypatch), main_loop_first_line(name)
+    the first line of its main loop, before any env step; returns the script's namespace there."""
+    script, line, stopped = Script(name, monkeypatch), main_loop_first_line(name), {}
 
     def watcher(namespace, lineno):
         if lineno == line:
+            stopped.update(namespace)
             raise Stop
 
     script.watch(watcher)
     script.run(argv)
+    assert stopped, f"{name} ended before its main loop"
+    return stopped
