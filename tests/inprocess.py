@@ -2,6 +2,7 @@
 "__main__", a patched sys.argv), optionally watching the lines of its main block: seconds instead of a
 subprocess's start-up, and the live objects of the run can be inspected where the tests need them."""
 import ast
+import functools
 import runpy
 import signal
 import sys
@@ -14,6 +15,7 @@ class Stop(Exception):
     """Raise it from a line watcher to end the run there (the script's `finally` still writes its summary)."""
 
 
+@functools.cache  # a parse of the script: once per test process
 def main_loop_first_line(name):
     """Line number of the first statement in the body of the script's main loop (the `for` that starts from
     the checkpoint: `range(start_step + 1, ...)` or `range(start_iteration + 1, ...)`)."""
