@@ -95,9 +95,9 @@ def test_without_independent_init_or_in_the_paper_chain_u2_to_uK_start_at_u1(nam
 def reference_chain(values, backflow):
     """The chain those flag values describe, built directly (the dynamics it then has: tests/test_consolidation.py)."""
     return Consolidation([torch.zeros(3)], values["num_consolidation_variables"], values.get("g12", 0.125),
-                         values["c1"], values["consolidation_lr"], backflow=backflow, chain=values.get("chain", "authors"),
-                         scaling=values.get("capacity_scaling", 20.0), recall_mask=values.get("recall_mask", True),
-                         clip=values.get("consolidation_clip", 10.0))
+                         values["c1"], values["consolidation_lr"], backflow=backflow,
+                         chain=values.get("chain", "authors"), scaling=values.get("capacity_scaling", 20.0),
+                         recall_mask=values.get("recall_mask", True), clip=values.get("consolidation_clip", 10.0))
 
 
 @pytest.mark.parametrize("name", SCRIPTS)
@@ -134,3 +134,4 @@ def test_every_chain_flag_reaches_the_chain(name, values, tmp_path_factory):
             assert recall.query.out_features == recall.key.out_features == XATTN["attention_dim"]
             assert recall.gain.item() == XATTN["attention_gain"]
             assert recall.flat.shape == (K - 1, chain.live.numel())
+            assert recall.mask is recalls[0].mask  # one recall mask (the online net's, which the loop sets)
