@@ -242,6 +242,7 @@ def test_td3_actor_update_ascends_min_q_at_a_clipped_sample_and_steps_only_the_a
     data = batch()
     torch.manual_seed(2)
     loss = td3.update_actor(data, actor, qf, 0.5, 0.3, opt)
+    assert all(p.grad is None for p in qf.parameters())  # the actor's backward writes no critic gradient
     mean = actor_by_hand(ref_actor, data["obs"])
     a = clipped_sample_by_hand(mean.detach(), 0.5, 0.3, seed=2)
     a = mean + (a - mean).detach()  # the sample's gradient is the mean's (straight-through)
@@ -414,6 +415,7 @@ def test_sf_actor_update_ascends_min_q_at_a_clipped_sample_and_steps_only_the_ac
     opt, ref_opt = torch.optim.Adam(actor.parameters(), lr=1e-2), torch.optim.Adam(ref_actor.parameters(), lr=1e-2)
     torch.manual_seed(2)
     loss = sf.update_actor(data, actor, net, w, 0.5, 0.3, opt)
+    assert all(p.grad is None for p in net.parameters())  # nor an SF gradient
     mean = actor_by_hand(ref_actor, torch.cat([data["obs"], w_unit.expand(6, -1)], 1))
     a = mean + (clipped_sample_by_hand(mean.detach(), 0.5, 0.3, seed=2) - mean).detach()
     q1, q2 = sf_by_hand(net, data["obs"], a, w.detach())

@@ -8,27 +8,13 @@ import torch
 
 import envs
 
-from inprocess import Script, Stop, main_loop_first_line
+from inprocess import until_the_loop
 from test_continuous import TINY as BODIES
 from test_fourrooms_agents import TINY as FOURROOMS
 from test_ppo import TINY as PPO
 from util import ROOT, load_script
 
 SCRIPTS = sorted(p.stem for p in (ROOT / "algorithms").glob("*.py"))
-
-
-def set_up(name, argv, monkeypatch):
-    """The script's namespace at the first line of its main loop."""
-    script, line, seen = Script(name, monkeypatch), main_loop_first_line(name), {}
-
-    def watcher(namespace, lineno):
-        if lineno == line:
-            seen.update(namespace)
-            raise Stop
-
-    script.watch(watcher)
-    script.run(argv)
-    return seen
 
 
 @pytest.mark.slow  # builds each script's envs and networks
@@ -39,13 +25,13 @@ def test_threads_and_fused_adam_reach_every_script(name, monkeypatch, tmp_path):
     try:
         for extra, want_threads, fused in (([], 1, True), (["--threads", "2", "--compile"], 2, False)):
             torch.set_num_threads(3)  # neither: the script must set it
-            namespace = set_up(name, [*tiny, "--runs-dir", tmp_path, *extra], monkeypatch)
+            namespace = until_the_loop(name, [*tiny, "--runs-dir", tmp_path, *extra], monkeypatch)
             assert torch.get_num_threads() == want_threads, extra
             optimizers = [v for v in namespace.values() if isinstance(v, torch.optim.Optimizer)]
             assert optimizers and all(o.defaults["fused"] is fused for o in optimizers), (extra, optimizers)
         if name == "td3":  # 0: torch's own count, untouched (the same line in every script)
             torch.set_num_threads(3)
-            set_up(name, [*tiny, "--runs-dir", tmp_path, "--threads", "0"], monkeypatch)
+            until_the_loop(name, [*tiny, "--runs-dir", tmp_path, "--threads", "0"], monkeypatch)
             assert torch.get_num_threads() == 3
     finally:
         torch.set_num_threads(threads)
