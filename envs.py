@@ -39,6 +39,7 @@ import math
 import os
 import sys
 import warnings
+from pathlib import Path
 from typing import Optional
 
 import gymnasium as gym
@@ -652,6 +653,31 @@ def check_env_id(env_id, fourrooms=True):
 RESUME_FLAGS = ("--resume", "--progress", "--no-progress", "--runs-dir")  # --runs-dir: ignored, the run stays put
 
 
+def check_writable(folder, flag="--runs-dir"):
+    """Raise a one-line ValueError unless `folder` (made later, with its parents) can be written: tried by making
+    and removing a temporary folder in its nearest existing ancestor, so nothing is left behind."""
+    import tempfile
+
+    path = Path(folder).absolute()
+    ancestor = next(p for p in (path, *path.parents) if p.exists())
+    try:
+        if not ancestor.is_dir():
+            raise NotADirectoryError(f"{ancestor} is a file")
+        os.rmdir(tempfile.mkdtemp(dir=ancestor, prefix=".writable-"))
+    except OSError as e:
+        raise ValueError(f"{flag} {folder}: cannot make a folder in {ancestor} ({e.strerror or e})") from None
+
+
+def _close_flags(cls, argv):
+    """The flags of cls closest to those of argv it does not have (a typo's "did you mean"), in tyro's names."""
+    known = ["--help"]
+    for f in dataclasses.fields(cls):
+        name = f.name.replace("_", "-")
+        known += [f"--{name}", f"--no-{name}"] if f.type is bool else [f"--{name}"]
+    unknown = [t.split("=")[0] for t in argv if t.startswith("--") and t.split("=")[0] not in known]
+    return [close for flag in unknown for close in difflib.get_close_matches(flag, known, n=1, cutoff=0.8)]
+
+
 def parse_cli(cls, argv):
     """tyro.cli(cls, args=argv), its errors as one-line ValueErrors (--help stays tyro's). An int flag also
     takes a float literal of an integer (1e5, 2.5e6); with --resume, only RESUME_FLAGS (docs/runs.md)."""
@@ -675,11 +701,14 @@ def parse_cli(cls, argv):
         body = lines[rules[0] + 1:rules[1]] if len(rules) > 1 else lines
         message = " ".join(line for line in body[:body.index("")] if line) if "" in body else " ".join(body)
         message = message.removeprefix("Error parsing ") or "bad arguments"
+        close = _close_flags(cls, argv)
+        message += f"; did you mean {' / '.join(close)}?" if close and "unrecognized" in message.lower() else ""
         raise ValueError(f"{message[0].lower()}{message[1:]} (see --help)") from None
     others = [t.split("=")[0] for t in argv if t.startswith("-") and t.split("=")[0] not in RESUME_FLAGS]
     if getattr(args, "resume", None) is not None and others:
         raise ValueError(f"--resume continues a run with its own arguments; it takes no {', '.join(others)} "
-                         f"(only --progress / --no-progress)")
+                         f"(only --progress / --no-progress, and --runs-dir, which changes nothing: the run "
+                         f"continues in its own folder)")
     return args
 
 

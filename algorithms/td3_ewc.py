@@ -46,8 +46,11 @@ try:  # the shared modules: a copied script needs them beside it
 except ModuleNotFoundError as e:
     if e.name not in ("envs", "consolidation"):
         raise
-    print(f"error: {Path(__file__).name} needs {e.name}.py: copy it from the repository beside the script",
-          file=sys.stderr)
+    text = Path(__file__).read_text()  # every missing one at once, not one a try
+    needs = [f"{name}.py" for name in ("envs", "consolidation") if importlib.util.find_spec(name) is None
+             and (f"    import {name}  #" in text or f"    from {name} import" in text)]
+    print(f"error: {Path(__file__).name} needs {', '.join(needs) or e.name + '.py'} beside it: copy "
+          f"{'them' if len(needs) > 1 else 'it'} from the repository", file=sys.stderr)
     sys.exit(2)
 
 
@@ -185,7 +188,8 @@ def parse_args(argv=None):
         run_dir = Path(args.resume)
         finished = run_dir / "summary.json"
         if not run_dir.is_dir():
-            raise ValueError(f"--resume {args.resume}: no such folder")
+            raise ValueError(f"--resume {args.resume}: " + ("give the run's folder (the one holding checkpoint.pt), "
+                             "not a file" if run_dir.is_file() else "no such folder"))
         if finished.is_file() and json.loads(finished.read_text())["status"] == "ok":
             raise ValueError(f"--resume {args.resume}: that run has already finished")
         if not (run_dir / "checkpoint.pt").is_file():
@@ -195,6 +199,7 @@ def parse_args(argv=None):
     if args.total_timesteps is None:
         args.total_timesteps = paper_budget(args.env_id)
     validate(args)
+    envs.check_writable(args.resume or args.runs_dir, "--resume" if args.resume else "--runs-dir")  # before any work
     return args, checkpoint
 
 
@@ -443,7 +448,7 @@ class Progress:
             sps, eta = f"{rate:.0f}", f"ETA {hms((self.total - step) / rate)}"
         else:
             sps, eta = f"{rate:.0f}", f"learning starts in {hms((self.learning_starts - step) / rate)}"
-        return (f"{step}/{self.total} ({100 * step / self.total:.1f}%) SPS {sps} {eta} "
+        return (f"{step}/{self.total} ({100 * step / self.total:.1f}%) recent SPS {sps} {eta} "
                 f"last episodic return {episode}")
 
     def __call__(self, step, last_return):

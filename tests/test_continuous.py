@@ -771,11 +771,11 @@ def test_script_runs_when_copied_next_to_the_shared_modules(tmp_path):
     """The design promise: copy one script with envs.py and consolidation.py anywhere and run it there; a
     missing one is named in one line."""
     shutil.copy(ROOT / "algorithms" / "sf_sc.py", tmp_path)
-    for missing in ("envs", "consolidation"):
+    for missing, them in (("envs.py, consolidation.py", "them"), ("consolidation.py", "it")):  # all at once
         proc, dirs = run_script("sf_sc", ["--help"], tmp_path / "runs", cwd=tmp_path)
         assert proc.returncode == 2 and dirs == [] and proc.stderr.strip().splitlines() == [
-            f"error: sf_sc.py needs {missing}.py: copy it from the repository beside the script"], proc.stderr
-        shutil.copy(ROOT / f"{missing}.py", tmp_path)
+            f"error: sf_sc.py needs {missing} beside it: copy {them} from the repository"], proc.stderr
+        shutil.copy(ROOT / missing.split(",")[0], tmp_path)
     for path in (ROOT / "algorithms" / "sf_sc.py", ROOT / "envs.py", ROOT / "consolidation.py"):
         shutil.copy(path, tmp_path)
     args = [*TINY, "--total-timesteps", "600", "--eval-frequency", "600"]  # later flags win in tyro

@@ -284,7 +284,7 @@ def test_progress_line_uses_the_rate_of_the_current_phase(dqn):
     progress.line(1000, -1.0, t0 + 2)
     assert "SPS - ETA -" in progress.line(1100, -1.0, t0 + 12)  # learning: its rate is not known yet
     line = progress.line(1200, 1.0, t0 + 22)  # 10 steps/s: 8800 steps left, 0:14:40
-    assert line == "1200/10000 (12.0%) SPS 10 ETA 0:14:40 last episodic return 1.0"
+    assert line == "1200/10000 (12.0%) recent SPS 10 ETA 0:14:40 last episodic return 1.0"
 
 
 # ----------------------------------------------------------------------------------------------------------
