@@ -43,6 +43,12 @@ PAPER_NAMES = {  # the paper's name of each script (README's table); figures and
 PANEL = 5  # methods per panel of a curves figure beyond which it is split into panels (each with SF + SC)
 CI_NOTE = "mean over seeds, band: 95 % percentile bootstrap CI"
 BAR_NOTE = "bars: mean over seeds, 95 % percentile bootstrap CI; dots: seeds"
+FONT = 8  # pt, the smallest text of a figure (notes, legends, tick labels): readable at 100 % and as embedded
+CHAINS = {"authors": "authors' chain (default)", "paper": "paper chain (Appendix B)"}  # --chain, docs/consolidation.md
+# Saved args that are not the experiment's config (docs/experiments.md#one-cell-one-flag-set): the seed, where and
+# how the run was kept and logged, and the speed flags, which change no result beyond float rounding
+NOT_CONFIG = ("seed", "exp_name", "runs_dir", "resume", "progress", "checkpoint_frequency", "save_model", "track",
+              "wandb_project_name", "wandb_entity", "cuda", "compile", "cudagraphs", "threads", "torch_deterministic")
 
 
 def label(method):
@@ -121,7 +127,7 @@ def name_methods(runs):
     """A run's method: its script, with " [flag set]" unless the set is a default one or the grid's base set (the
     set most runs share, e.g. a CPU grid's sizes), so only the variants (a K sweep's sets) carry a name."""
     sets = [r["flag_set"] for r in runs]
-    base = set(DEFAULT_SETS) | ({max(set(sets), key=sets.count)} if sets else set())
+    base = set(DEFAULT_SETS) | ({max(sorted(set(sets)), key=sets.count)} if sets else set())  # a tie: the first
     for run in runs:
         run["method"] = run["script"] if run["flag_set"] in base else f"{run['script']} [{run['flag_set']}]"
     return runs
@@ -142,13 +148,59 @@ def export(runs, path):
     return len(records)
 
 
-def experiments(runs):
-    """{(env_id, drift, severity): {method: [runs with status ok]}} in a stable order."""
+def run_id(run):
+    return run["dir"].name if run["dir"] is not None else run["name"]
+
+
+def differing_flags(runs, leave_out=()):
+    """The config args (saved args but NOT_CONFIG and leave_out) whose values differ between runs. An arg some runs
+    lack (saved before the flag existed) is not compared."""
+    keys = set.intersection(*(set(r["args"]) for r in runs)) - set(NOT_CONFIG) - set(leave_out) if runs else set()
+    return sorted(k for k in keys if len({json.dumps(r["args"][k], sort_keys=True) for r in runs}) > 1)
+
+
+def flag_values(run, flags):
+    """'--hidden-dim 32, --total-timesteps 2000': the run's values of these args, as flags."""
+    return ", ".join(f"--{k.replace('_', '-')} {run['args'][k]}" for k in flags)
+
+
+def one_per_seed(runs, what, stream=None):
+    """The runs with a repeated seed counted once (the first by run folder), with a warning naming them."""
+    by_seed = defaultdict(list)
+    for run in sorted(runs, key=run_id):
+        by_seed[run["seed"]].append(run)
+    for seed, same in sorted(by_seed.items(), key=lambda kv: str(kv[0])):
+        if len(same) > 1:
+            print(f"warning: seed {seed} of {what} is in {len(same)} runs ({', '.join(map(run_id, same))}); "
+                  f"counted once ({run_id(same[0])})", file=stream or sys.stderr)
+    return [same[0] for same in by_seed.values()]
+
+
+def split_cells(method, runs):
+    """{method: runs} when the runs share one flag set, else one cell per set of values of the flags they differ in,
+    named by them: "sf_sc [--hidden-dim 32]" (a method is one flag set; docs/experiments.md)."""
+    flags = differing_flags(runs)
+    if not flags:
+        return {method: runs}
+    cells = defaultdict(list)
+    for run in runs:
+        cells[f"{method} [{flag_values(run, flags)}]"].append(run)
+    return dict(cells)
+
+
+def experiments(runs, stream=None):
+    """{(env_id, drift, severity): {method: [runs with status ok]}} in a stable order: runs of one method that differ
+    in flags are split into cells named by those flags, and a seed counts once in each cell."""
     groups = defaultdict(lambda: defaultdict(list))
     for run in runs:
         if run["summary"].get("status") == "ok":
             groups[(run["env_id"], run["drift"], run["severity"])][run["method"]].append(run)
-    return {k: dict(sorted(v.items())) for k, v in sorted(groups.items())}
+    out = {}
+    for key, methods in sorted(groups.items()):
+        cells = {name: cell for method, rs in methods.items() for name, cell in split_cells(method, rs).items()}
+        out[key] = {name: one_per_seed(cell, f"{label(name)} ({title(key)})", stream)
+                    for name, cell in sorted(cells.items())}
+    return out
 
 
 def exp_name(key):
@@ -207,6 +259,26 @@ def consolidation_k(run):
 def consolidation_chain(run):
     """A consolidation run's chain (--chain); one saved before the flag existed ran the paper chain."""
     return run["args"].get("chain", "paper")
+
+
+def k_sweep(methods):
+    """{line: {K: runs}}: a line per chain, K = 0 its SF runs; runs that differ in other flags than K and the chain
+    are lines of their own. Only lines with two or more K of the consolidation script: a grid of one K is no sweep."""
+    runs = [r for rs in methods.values() for r in rs if consolidation_k(r) is not None]
+    flags = differing_flags(runs, leave_out=("num_consolidation_variables", "chain"))
+    sf_runs, lines = defaultdict(list), defaultdict(lambda: defaultdict(list))
+    for run in runs:
+        other = flag_values(run, flags)
+        if consolidation_k(run) == 0:
+            sf_runs[other].append(run)
+        else:
+            chain = CHAINS.get(consolidation_chain(run), f"{consolidation_chain(run)} chain")
+            lines[f"{chain}{', ' + other if other else ''}", other][consolidation_k(run)].append(run)
+    out = {}
+    for (line, other), by_k in sorted(lines.items(), key=lambda kv: -sum(map(len, kv[1].values()))):  # most first
+        if len(by_k) >= 2:
+            out[line] = {k: v for k, v in [(0, sf_runs[other])] + sorted(by_k.items()) if v}
+    return out
 
 
 def param_count(run):
@@ -276,7 +348,7 @@ def plot_curves(ax, data, ylabel, palette=None, names=label):
         ax.fill_between(d["x"], d["low"], d["high"], color=palette[name], alpha=0.2, linewidth=0)
     ax.set_xlabel("env steps")
     ax.set_ylabel(ylabel)
-    ax.legend(fontsize=7, title=CI_NOTE, title_fontsize=6)
+    ax.legend(fontsize=FONT, title=CI_NOTE, title_fontsize=FONT)
 
 
 def panels(methods):
@@ -297,10 +369,16 @@ def plot_bars(ax, data, ylabel):
     err = [[data[m]["mean"] - data[m]["low"] for m in labels], [data[m]["high"] - data[m]["mean"] for m in labels]]
     ax.bar(range(len(labels)), means, yerr=err, capsize=3, color=colors(len(labels)))
     for i, m in enumerate(labels):
-        ax.scatter([i] * len(data[m]["values"]), data[m]["values"], color="k", s=6, zorder=3)
-    ax.set_xticks(range(len(labels)), [label(m) for m in labels], rotation=30, ha="right", fontsize=7)
+        ax.scatter(dot_offsets(len(data[m]["values"])) + i, data[m]["values"], color="k", s=8, zorder=3)
+    ax.set_xticks(range(len(labels)), [label(m) for m in labels], rotation=30, ha="right", fontsize=FONT)
     ax.set_ylabel(ylabel)
-    ax.text(0.01, 0.99, BAR_NOTE, transform=ax.transAxes, fontsize=6, va="top")
+    ax.set_xlabel(BAR_NOTE, fontsize=FONT)
+
+
+def dot_offsets(n, centre=0.25, spread=0.1):
+    """x offsets of n seed dots from their bar's centre: right of the error bar (whose caps sit at the 2-seed
+    interval's ends, the seeds themselves), spread evenly so equal values stay apart."""
+    return centre + (np.linspace(-spread, spread, n) if n > 1 else np.zeros(1))
 
 
 def save(fig, path):
@@ -352,53 +430,43 @@ def make_figures(runs, out):
                                         high=np.asarray(high).tolist(), seeds=len(segs),
                                         unsolved=[sum(a[j] is None for a in raw) for j in range(n)])
             if data:
-                fig, ax = plt.subplots(figsize=(7, 4))
+                fig, ax = plt.subplots(figsize=(8, 4))
                 width = 0.8 / len(data)
                 for (method, d), color in zip(data.items(), colors(len(data))):
                     i = list(data).index(method)
                     xs = np.arange(len(d["mean"])) + i * width
                     err = [np.subtract(d["mean"], d["low"]), np.subtract(d["high"], d["mean"])]
                     bars = ax.bar(xs, d["mean"], width, yerr=err, capsize=2, label=label(method), color=color)
-                    for bar, x, unsolved in zip(bars, xs, d["unsolved"]):
+                    for bar, x, unsolved, high in zip(bars, xs, d["unsolved"], d["high"]):
                         if unsolved:  # a seed that never got there counts the whole segment: say so on the bar
                             bar.set_hatch("//")
-                            ax.text(x, bar.get_height(), f"{unsolved}/{d['seeds']}\nnever", ha="center",
-                                    va="bottom", fontsize=5)
+                            ax.text(x, max(bar.get_height(), high), f"{unsolved}/{d['seeds']}\nnever", ha="center",
+                                    va="bottom", fontsize=FONT)  # above the error bar's cap
                 n = max(len(d["mean"]) for d in data.values())
                 ax.set_xticks(np.arange(n) + 0.4 - width / 2, [f"segment {s + 1}" for s in range(n)])
                 ax.set_ylabel("env steps to a good policy")
-                ax.margins(y=0.12)  # room for the "never" counts
-                ax.legend(fontsize=7, title="mean, 95 % bootstrap CI; hatched: k/n seeds never got there "
-                          "(counted as the whole segment)", title_fontsize=5)
+                ax.margins(y=0.15)  # room for the "never" counts
+                ax.legend(fontsize=FONT, loc="upper left", bbox_to_anchor=(1.01, 1))  # beside the bars
+                ax.set_xlabel("mean over seeds, 95 % bootstrap CI; hatched: k/n seeds never got there (counted as "
+                              "the whole segment)", fontsize=FONT)
                 ax.set_title(title(key))
                 save(fig, out / f"steps_{name}.png")
                 figures[f"steps_{name}.png"] = data
 
-        sf_runs, by_chain = [], defaultdict(lambda: defaultdict(list))  # K = 0 is SF, shared by every chain
-        for rs in methods.values():
-            for r in rs:
-                k = consolidation_k(r)
-                if k == 0:
-                    sf_runs.append(r)
-                elif k is not None:
-                    by_chain[consolidation_chain(r)][k].append(r)
-        chains = sorted(by_chain, key=lambda c: -sum(map(len, by_chain[c].values())))  # the most runs first
-        if chains and len(by_chain[chains[0]]) + bool(sf_runs) >= 2:
-            data, (fig, ax) = {}, plt.subplots(figsize=(5, 4))
-            for i, chain in enumerate(chains):
-                points = per_method({k: v for k, v in [(0, sf_runs)] + sorted(by_chain[chain].items()) if v},
-                                    lambda r: r["summary"].get("auc"))
-                ks = list(points)
-                ax.errorbar(ks, [d["mean"] for d in points.values()],
-                                     yerr=[[d["mean"] - d["low"] for d in points.values()],
-                                           [d["high"] - d["mean"] for d in points.values()]], marker="o",
-                                     capsize=3, label=f"{chain} chain")
-                data.update({f"{k}" if i == 0 else f"{k} ({chain} chain)": d for k, d in points.items()
-                             if i == 0 or k})
-            ax.set_xticks(sorted({int(k.split()[0]) for k in data}))
-            ax.set_xlabel("K, consolidation variables (0: SF); mean, 95 % bootstrap CI")
+        lines = k_sweep(methods)
+        if lines:
+            data, (fig, ax) = {}, plt.subplots(figsize=(6, 4))
+            for line, by_k in lines.items():
+                points = per_method(by_k, lambda r: r["summary"].get("auc"))
+                ax.errorbar(list(points), [d["mean"] for d in points.values()],
+                            yerr=[[d["mean"] - d["low"] for d in points.values()],
+                                  [d["high"] - d["mean"] for d in points.values()]], marker="o", capsize=3,
+                            label=line)
+                data[line] = {str(k): d for k, d in points.items()}
+            ax.set_xticks(sorted({int(k) for points in data.values() for k in points}))
+            ax.set_xlabel("K, consolidation variables (0: SF)")
             ax.set_ylabel("AUC of the evaluation return")
-            ax.legend(fontsize=7)
+            ax.legend(fontsize=FONT, title="mean over seeds, 95 % bootstrap CI", title_fontsize=FONT)
             ax.set_title(title(key))
             save(fig, out / f"k_sweep_{name}.png")
             figures[f"k_sweep_{name}.png"] = data
@@ -436,7 +504,7 @@ def make_figures(runs, out):
             ax.set_xscale("log")
             ax.set_xlabel("parameters")
             ax.set_ylabel("AUC of the evaluation return")
-            ax.legend(fontsize=7, title="mean over seeds, 95 % percentile bootstrap CI", title_fontsize=6)
+            ax.legend(fontsize=FONT, title="mean over seeds, 95 % percentile bootstrap CI", title_fontsize=FONT)
             ax.set_title(title(key))
             save(fig, out / f"capacity_{name}.png")
             figures[f"capacity_{name}.png"] = data

@@ -596,8 +596,8 @@ def test_plot_writes_every_figure_with_the_right_curves_and_seeds(tmp_path, monk
     assert curves["td3"]["low"][1] == 1.0 and curves["td3"]["high"][1] == 3.0
     auc = figures[f"auc_{exp}.png"]
     assert auc["td3"]["values"] == [200.0, 500.0] and auc["td3"]["mean"] == 350.0
-    assert list(figures[f"k_sweep_{exp}.png"]) == ["0", "3", "9"]
-    assert figures[f"k_sweep_{exp}.png"]["9"]["mean"] == 500.0
+    sweep_line = figures[f"k_sweep_{exp}.png"]["paper chain (Appendix B)"]  # saved before --chain: the paper's
+    assert list(sweep_line) == ["0", "3", "9"] and sweep_line["9"]["mean"] == 500.0
     att = figures[f"attention_{exp}.png"]
     assert list(att) == ["sf_sc"] and list(att["sf_sc"]) == ["u2", "u3"]
     assert att["sf_sc"]["u2"]["x"] == [100, 200] and att["sf_sc"]["u2"]["seeds"] == 2
@@ -644,6 +644,110 @@ def test_methods_carry_a_flag_set_name_only_where_they_are_variants():
     runs = [dict(script=s, flag_set=f) for s, f in (("td3", "cpu"), ("sf_sc", "cpu"), ("sf_sc", "cpu_k3"),
                                                       ("sf", "cpu"), ("sf_sc", "paper"))]
     assert [r["method"] for r in plot.name_methods(runs)] == ["td3", "sf_sc", "sf_sc [cpu_k3]", "sf", "sf_sc"]
+
+
+def plain_run(folder, script, seed, auc, stamp, **args):
+    """A run folder outside a sweep (the README's quick command), as the script names it."""
+    d = folder / f"cheetah__{script}__{seed}__{stamp}"
+    d.mkdir(parents=True)
+    (d / "summary.json").write_text(json.dumps(dict(status="ok", eval_steps=[0, 100], eval_returns=[0.0, auc / 50],
+                                                    auc=auc, sps=1.0, args=dict(env_id="cheetah", drift="periodic",
+                                                    severity="severe", seed=seed, exp_name=script, **args))))
+
+
+def test_a_cell_is_one_flag_set_and_a_seed_counts_once(tmp_path, capsys):
+    """The quick command twice (seed 1, hidden 64) and a sweep at another size (seeds 1-3, hidden 32): two cells
+    named by the flags they differ in; the repeated seed once, with a warning naming its runs. Flags that are not
+    the experiment's config (where the run was kept, its speed flags) split nothing."""
+    runs_dir = tmp_path / "runs"
+    plain_run(runs_dir, "sf_sc", 1, 100.0, 1001, hidden_dim=64, total_timesteps=4000, runs_dir="runs")
+    plain_run(runs_dir, "sf_sc", 1, 300.0, 1002, hidden_dim=64, total_timesteps=4000, runs_dir="x", compile=True)
+    for seed in (1, 2, 3):
+        fake_cell(runs_dir, "sf_sc", "cheetah", seed, [0.0, 1.0, 2.0], flag_set="demo",
+                  args=dict(hidden_dim=32, total_timesteps=2000, progress=False))
+    methods = plot.experiments(plot.load_runs(runs_dir))["cheetah", "periodic", "severe"]
+    assert {m: sorted(r["seed"] for r in rs) for m, rs in methods.items()} == {
+        "sf_sc [--hidden-dim 32, --total-timesteps 2000]": [1, 2, 3],
+        "sf_sc [--hidden-dim 64, --total-timesteps 4000]": [1]}
+    assert [r["summary"]["auc"] for r in methods["sf_sc [--hidden-dim 64, --total-timesteps 4000]"]] == [100.0]
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and ("warning: seed 1 of SF + SC [--hidden-dim 64, --total-timesteps 4000] (cheetah, "
+                                     "drift periodic, severe) is in 2 runs (cheetah__sf_sc__1__1001, "
+                                     "cheetah__sf_sc__1__1002); counted once (cheetah__sf_sc__1__1001)") in err
+    figures = plot.make_figures(plot.load_runs(runs_dir), tmp_path / "out")
+    assert "SF + SC [--hidden-dim 32, --total-timesteps 2000] | 3 |" in (tmp_path / "out" / "results.md").read_text()
+    assert figures["curves_cheetah__periodic__severe.png"]["sf_sc [--hidden-dim 64, --total-timesteps 4000]"][
+        "seeds"] == [1]
+
+
+def test_claims_refuse_a_cell_whose_runs_differ_in_flags(tmp_path, capsys):
+    runs_dir = tmp_path / "runs"
+    for seed, hidden in ((1, 64), (2, 32)):
+        plain_run(runs_dir, "td3", seed, 100.0, 1000 + seed, hidden_dim=hidden)
+    assert claims.main([str(runs_dir)]) == 2
+    assert capsys.readouterr().err.strip().splitlines() == [
+        "error: TD3 (severe) on cheetah, drift periodic: its runs differ in --hidden-dim (cheetah__td3__1__1001, "
+        "cheetah__td3__2__1002); a cell is one flag set (plot.py draws them apart)"]
+
+
+def test_a_k_sweep_figure_only_for_two_or_more_k_of_one_script(tmp_path):
+    runs_dir = tmp_path / "runs"
+    for seed in (1, 2):  # a Fig. 5 grid: SF and SF + SC at the default K, no K sweep
+        fake_cell(runs_dir, "sf", "cheetah", seed, [0.0, 1.0])
+        fake_cell(runs_dir, "sf_sc", "cheetah", seed, [0.0, 2.0], args={"num_consolidation_variables": 9,
+                                                                         "chain": "authors"})
+    assert not any(f.startswith("k_sweep") for f in plot.make_figures(plot.load_runs(runs_dir), tmp_path / "a"))
+    for seed in (1, 2):
+        fake_cell(runs_dir, "sf_sc", "cheetah", seed, [0.0, 3.0], flag_set="k3",
+                  args={"num_consolidation_variables": 3, "chain": "authors"})
+    figure = plot.make_figures(plot.load_runs(runs_dir), tmp_path / "b")["k_sweep_cheetah__periodic__severe.png"]
+    assert list(figure) == ["authors' chain (default)"] and list(figure["authors' chain (default)"]) == ["0", "3", "9"]
+
+
+def test_figures_are_readable(tmp_path, monkeypatch):
+    """Every figure kind: no text under plot.FONT pt, every text inside the figure (no cut x label), seed dots beside
+    the error bars' caps, the four-rooms legend off the bars."""
+    import matplotlib.collections
+    import matplotlib.patches
+    import matplotlib.text
+
+    runs_dir = tmp_path / "runs"
+    fake_runs(runs_dir)
+    for seed in (1, 2):
+        for script in ("dqn", "dqn_sc", "dqn_sf_sc"):
+            fake_cell(runs_dir, script, "fourrooms", seed, [0.0, 1.0], args={"steps_per_task": 100},
+                      extra={"steps_to_threshold_length": [40 + 10 * seed, None if script == "dqn" else 60]})
+    monkeypatch.setattr(plot, "param_count", lambda r: 15 if r["script"] == "sf" else None)
+    checked, save = [], plot.save
+
+    def check(fig, path):
+        fig.tight_layout()
+        fig.canvas.draw()
+        box = fig.bbox
+        texts = [t for t in fig.findobj(matplotlib.text.Text) if t.get_visible() and t.get_text().strip()]
+        assert all(t.get_fontsize() >= plot.FONT for t in texts), [(path.name, t.get_text()) for t in texts
+                                                                   if t.get_fontsize() < plot.FONT]
+        for ax in fig.axes:  # the drawn texts (tick labels in view) inside the figure
+            ticks = [t.label1 for axis, (lo, hi) in ((ax.xaxis, sorted(ax.get_xlim())), (ax.yaxis, sorted(ax.get_ylim())))
+                     for t in axis.get_major_ticks() if lo <= t.get_loc() <= hi]
+            for text in [ax.xaxis.label, ax.yaxis.label, ax.title, *ax.texts, *ticks,
+                         *(ax.get_legend().get_texts() if ax.get_legend() else [])]:
+                extent = text.get_window_extent()
+                assert box.x0 - 1 <= extent.x0 and extent.x1 <= box.x1 + 1 and box.y0 - 1 <= extent.y0 and (
+                    extent.y1 <= box.y1 + 1), (path.name, text.get_text())
+            bars = [p for p in ax.patches if isinstance(p, matplotlib.patches.Rectangle) and p.get_height() > 0]
+            dots = [c for c in ax.collections if isinstance(c, matplotlib.collections.PathCollection)]
+            for dot in dots:  # the 2-seed interval's caps sit at the seeds' values: the dots go beside them
+                assert all(abs(x - round(x)) >= 0.1 for x, _ in dot.get_offsets()), path.name
+            if ax.get_legend() and path.name.startswith("steps"):
+                legend = ax.get_legend().get_window_extent()
+                assert not any(legend.overlaps(bar.get_window_extent()) for bar in bars)
+        checked.append(path.name.split("_")[0])
+        save(fig, path)
+
+    monkeypatch.setattr(plot, "save", check)
+    plot.make_figures(plot.load_runs(runs_dir), tmp_path / "out")
+    assert set(checked) == {"curves", "auc", "steps", "k", "attention", "capacity", "samples", "throughput"}
 
 
 def test_an_export_holds_no_paths_and_gives_the_same_figures_as_the_run_folders(tmp_path, monkeypatch):

@@ -130,6 +130,15 @@ def experiments(runs, seeds):
         if run["summary"].get("status") == "ok" and (not seeds or run["seed"] in seeds):
             key = (run["env_id"], run["drift"], run["args"].get("total_timesteps"))
             out.setdefault(key, {}).setdefault(run_cell(run), []).append(run)
+    for (env_id, drift, _), by_cell in out.items():  # a cell is one flag set, and a seed counts once (plot.py's rule)
+        for cell, rs in by_cell.items():
+            flags = plot.differing_flags(rs)
+            if flags:
+                raise ValueError(f"{label(cell)} on {env_id}, drift {drift}: its runs differ in "
+                                 f"{', '.join('--' + f.replace('_', '-') for f in flags)} "
+                                 f"({', '.join(map(plot.run_id, rs))}); a cell is one flag set (plot.py draws "
+                                 "them apart)")
+            by_cell[cell] = plot.one_per_seed(rs, f"{label(cell)} on {env_id}, drift {drift}")
     return dict(sorted(out.items(), key=lambda kv: (kv[0][:2], kv[0][2] or 0)))
 
 
@@ -322,8 +331,12 @@ def main(argv=None):
     if not Path(args.runs).exists():
         print(f"error: no such folder or file: {args.runs}", file=sys.stderr)
         return 2
-    exps = {key: by_cell for key, by_cell in experiments(plot.load_runs(args.runs), set(args.seeds or ())).items()
-            if CELLS & set(by_cell)}  # e.g. four rooms (the DQN scripts) left out
+    try:
+        exps = {key: by_cell for key, by_cell in experiments(plot.load_runs(args.runs), set(args.seeds or ())).items()
+                if CELLS & set(by_cell)}  # e.g. four rooms (the DQN scripts) left out
+    except ValueError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
     if not exps:
         print(f"error: no finished run of a claim's cell under {args.runs}", file=sys.stderr)
         return 2
