@@ -20,6 +20,7 @@ import fcntl
 import getpass
 import json
 import os
+import re
 import shlex
 import shutil
 import signal
@@ -196,11 +197,18 @@ def state(cell_dir):
     return "rerun", latest
 
 
+def shared_envs():
+    """envs.py, the scripts' shared module (a checkpoint pickles its objects; its checks are the scripts')."""
+    if str(ROOT) not in sys.path:  # sys.path[0] is experiments/
+        sys.path.insert(1, str(ROOT))
+    import envs
+    return envs
+
+
 def checkpoint_step(run_dir):
     """The env step a run's checkpoint was written at (its loop's global_step), None where it cannot be read. torch
     is imported only here; mmap reads the pickled dict and leaves the tensors (the replay memory) on disk."""
-    if str(ROOT) not in sys.path:  # the checkpoint pickles objects of envs.py; sys.path[0] is experiments/
-        sys.path.insert(1, str(ROOT))
+    shared_envs()  # the checkpoint pickles objects of envs.py
     try:
         import torch
         return int(torch.load(run_dir / "checkpoint.pt", map_location="cpu", mmap=True,
@@ -320,6 +328,24 @@ def log_error(cell_dir):
 
 
 # Local backend ---------------------------------------------------------------------------------------------------
+PROGRESS = re.compile(r"^(\d+)/(\d+) \([\d.]+%\) (?:recent )?SPS (\d+) ETA \d")  # a script's training-phase line
+ROUGHLY = re.compile(r"roughly (\d+):(\d\d):(\d\d) for (\d+) steps")  # a script's CPU estimate (its warning)
+
+
+def log_news(cell_dir):
+    """(step, total, recent SPS) of this attempt's last progress line in the cell's log.txt (None before learning
+    starts: the random-action phase's rate says nothing of training's), and its warning lines."""
+    try:
+        with open(cell_dir / "log.txt", "rb") as f:
+            f.seek(max(0, f.seek(0, 2) - 20_000))
+            tail = f.read().decode(errors="replace").rsplit("\n# ", 1)[-1]  # this attempt's output
+    except OSError:
+        return None, []
+    lines = [line.strip() for line in tail.splitlines()]
+    last = next((m for m in map(PROGRESS.match, reversed(lines)) if m), None)
+    return (tuple(map(int, last.groups())) if last else None), [line for line in lines if line.startswith("warning:")]
+
+
 def fmt_time(seconds):
     seconds = int(seconds)
     return f"{seconds // 3600}:{seconds // 60 % 60:02d}:{seconds % 60:02d}"
@@ -329,7 +355,8 @@ class Progress:
     """Whole-sweep progress: runs done / running / failed, and an ETA. Scripts differ several-fold in speed (the
     cross-attention ones ~5x slower than td3), so each run left is timed at the pace (seconds an env step, one
     worker) of its script's finished runs, or of all finished runs while its script has none; a running run is
-    credited with the time it has run so far."""
+    credited with the time it has run so far. Before a script has a finished run, its running runs' own progress
+    lines (their recent training rate, `observed`) stand in for that pace."""
 
     def __init__(self, left, skipped, workers=1, stream=None):
         self.left = dict(left)  # run -> env steps it will run
@@ -337,6 +364,7 @@ class Progress:
         self.stream = stream or sys.stderr
         self.done = self.failed = 0
         self.started = {}  # run -> when it was launched
+        self.live = {}  # run -> (env steps it has left, its recent SPS) from its progress line
         self.pace = {}  # script -> [seconds, env steps] of its runs that ended ok
         self.start = time.time()
 
@@ -346,6 +374,7 @@ class Progress:
     def finished(self, run, ok, now=None):
         """A run ended: its time and steps set its script's pace if it ended ok; either way they are no longer left."""
         steps, seconds = self.left.pop(run), (now or time.time()) - self.started.pop(run)
+        self.live.pop(run, None)
         if ok:
             self.done += 1
             pace = self.pace.setdefault(run.script, [0.0, 0])
@@ -353,15 +382,26 @@ class Progress:
         else:
             self.failed += 1
 
+    def observed(self, run, step, total, sps):
+        """A running run's progress line: at `step` of `total`, `sps` env steps a second lately (training)."""
+        if run in self.left and sps > 0:
+            self.live[run] = (max(0, total - step), sps)
+
     def eta(self, now):
         """Seconds left: the runs' time left spread over the workers, and at least the longest run's; None before a
-        first run has ended ok."""
+        first run has ended ok or shown its training rate."""
         all_steps = sum(steps for _, steps in self.pace.values())
-        if not all_steps:
+        live = defaultdict(list)  # script -> seconds an env step of its running runs
+        for run, (_, sps) in self.live.items():
+            live[run.script].append(1 / sps)
+        if not all_steps and not live:
             return None
-        overall = sum(sec for sec, _ in self.pace.values()) / all_steps
-        per_step = {script: sec / steps for script, (sec, steps) in self.pace.items() if steps}
-        rest = [max(0.0, steps * per_step.get(run.script, overall) - (now - self.started.get(run, now)))
+        overall = (sum(sec for sec, _ in self.pace.values()) / all_steps if all_steps else
+                   sum(map(sum, live.values())) / sum(map(len, live.values())))
+        per_step = {script: sum(v) / len(v) for script, v in live.items()}
+        per_step.update({script: sec / steps for script, (sec, steps) in self.pace.items() if steps})  # ended runs
+        rest = [self.live[run][0] / self.live[run][1] if run in self.live and run.script not in self.pace else
+                max(0.0, steps * per_step.get(run.script, overall) - (now - self.started.get(run, now)))
                 for run, steps in self.left.items()]
         return max(sum(rest) / self.workers, max(rest, default=0.0))
 
@@ -382,6 +422,26 @@ class Progress:
         print(self.line(running), file=self.stream, flush=True)
 
 
+def news(run, cell_dir, progress, warned):
+    """Pass a running run's progress line to the sweep's ETA, and its warnings to the terminal (once a script: a
+    paper-scale CPU run's duration, with the total for that script's runs left), not only into its log.txt."""
+    line, warnings = log_news(cell_dir)
+    if line:
+        progress.observed(run, *line)
+    for warning in warnings:
+        if (run.script, warning.split(":")[1]) in warned:
+            continue
+        warned.add((run.script, warning.split(":")[1]))
+        rough, total = ROUGHLY.search(warning), ""
+        if rough:
+            h, m, s, steps = map(int, rough.groups())
+            left = [n for r, n in progress.left.items() if r.script == run.script]
+            seconds = (h * 3600 + m * 60 + s) / steps * sum(left) / progress.workers
+            total = f" [the sweep's {len(left)} {run.script} runs left: roughly {fmt_time(seconds)} on " \
+                    f"{progress.workers} workers]"
+        print(f"sweep: {run.name}: {warning}{total}", file=sys.stderr, flush=True)
+
+
 def run_local(runs, runs_dir, algorithms_dir, workers, threads, interval=10.0):
     """A pool of `workers` runs at a time; returns the number of failed runs (130 after a Ctrl-C)."""
     todo = [r for r in runs if state(runs_dir / r.name)[0] != "done"]
@@ -390,7 +450,7 @@ def run_local(runs, runs_dir, algorithms_dir, workers, threads, interval=10.0):
         return 0
     # the ETA's steps: a resumed run runs only its rest
     progress = Progress({r: steps_left(r, runs_dir / r.name) for r in todo}, len(runs) - len(todo), workers)
-    queue, running, stopping = list(todo), {}, False
+    queue, running, stopping, warned = list(todo), {}, False, set()
     last_line = 0.0
     signal.signal(signal.SIGINT, signal.default_int_handler)  # even where started with SIGINT ignored (nohup, &)
     signal.signal(signal.SIGTERM, signal.default_int_handler)  # kill: the same clean stop as a Ctrl-C
@@ -416,6 +476,8 @@ def run_local(runs, runs_dir, algorithms_dir, workers, threads, interval=10.0):
                     print(f"sweep: {run.name} exited with status {rc}{f' ({error})' if error else ''}; log in "
                           f"{runs_dir / run.name / 'log.txt'}", file=sys.stderr, flush=True)
             if time.time() - last_line >= interval or not (queue or running):
+                for run in running:
+                    news(run, runs_dir / run.name, progress, warned)
                 progress.show(len(running))
                 last_line = time.time()
             time.sleep(0.2)
@@ -770,7 +832,7 @@ def parse_args(argv=None):
     p.add_argument("--env-ids", nargs="+", help="env ids (cheetah, walker, quadruped, humanoid, fourrooms, ...)")
     p.add_argument("--drifts", nargs="+", help="drift processes (default: periodic)")
     p.add_argument("--severities", nargs="+", help="drift severities (default: severe)")
-    p.add_argument("--seeds", nargs="+", type=int, help="seeds")
+    p.add_argument("--seeds", nargs="+", type=int, help="seeds (required without a TOML grid)")
     p.add_argument("--flags", nargs="+", metavar="NAME=FLAGS",
                    help="named extra flag sets, e.g. 'k3=--num-consolidation-variables 3'")
     p.add_argument("--runs-dir", default="runs/sweep", help="folder of the sweep's cells (default: runs/sweep)")
@@ -850,15 +912,17 @@ def refusals(runs, runs_dir):
     return out
 
 
-def refused_flags(runs, algorithms_dir):
+def refused_flags(runs, algorithms_dir, runs_dir):
     """[(run, why)] of the distinct (script, env, drift, severity, flag set) a script refuses, found without
     running anything: each script is imported (its main loop is under __main__) and its parse_args, the tyro
-    parse and validate() a launch would do, is called on the cell's flags. Seeds do not change the answer."""
+    parse and validate() a launch would do, is called on the cell's flags and --runs-dir (the runs dir: its cell
+    folder is made later). Seeds do not change the answer."""
     import importlib.util
 
     out, modules, seen = [], {}, set()
     for run in runs:
-        argv = ["--env-id", run.env_id, "--drift", run.drift, "--severity", run.severity, *run.flags]
+        argv = ["--env-id", run.env_id, "--drift", run.drift, "--severity", run.severity, "--runs-dir",
+                str(runs_dir), *run.flags]  # as command() orders them
         if (run.script, *argv) in seen:
             continue
         seen.add((run.script, *argv))
@@ -910,6 +974,11 @@ def main(argv=None):
             print(slurm_plan(args, sum(state(runs_dir / r.name)[0] != "done" and r.script not in missing
                                        and r.name not in queued for r in runs), runs_dir))
         return 0
+    try:  # before any work: a runs dir that cannot be made is one line, not a traceback
+        shared_envs().check_writable(args.runs_dir)
+    except ValueError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
     if missing and not args.skip_missing:
         print(f"error: scripts not found in {args.algorithms_dir}: "
               f"{', '.join(name + hint for name, hint in missing.items())} (--skip-missing leaves their runs out)",
@@ -925,7 +994,8 @@ def main(argv=None):
     if args.workers < 1:
         print(f"error: --workers must be >= 1, got {args.workers}", file=sys.stderr)
         return 2
-    refused = refused_flags([r for r in runs if state(runs_dir / r.name)[0] != "done"], args.algorithms_dir)
+    refused = refused_flags([r for r in runs if state(runs_dir / r.name)[0] != "done"], args.algorithms_dir,
+                            runs_dir)
     if refused:  # one bad flag set fails every cell that has it: nothing is started
         (run, why), more = refused[0], f" (and {len(refused) - 1} more)" if len(refused) > 1 else ""
         print(f"error: {run.script} refuses flag set {run.flag_set!r} ({run.env_id}, {run.drift}, {run.severity})"

@@ -511,6 +511,56 @@ def test_progress_line_counts_and_eta_at_each_scripts_pace():
     assert p.pace == {"td3": [10.0, 100], "sf_sc_xattn": [50.0, 100]}
 
 
+def test_sweep_eta_and_warnings_from_the_running_runs_logs(tmp_path, capsys):
+    """Before any run has ended, the ETA comes from the running runs' own progress lines (their training rate; the
+    random-action phase's says nothing), and a script's CPU warning reaches the terminal once, with the total."""
+    a, b, c = (sweep.Run("sf_sc", "humanoid", "periodic", "severe", "paper", (), seed) for seed in (1, 2, 3))
+    p = sweep.Progress({a: 1000, b: 1000, c: 1000}, skipped=0, workers=2)
+    p.launched(a, p.start)
+    p.launched(b, p.start)
+    assert p.line(running=2, now=p.start + 5).endswith("ETA -")
+    logs = {a: ["# 2026-12-24 12:00:00 new: python sf_sc.py", "warning: paper-scale networks on the CPU: roughly "
+                "1:00:00 for 1000 steps; for a CPU run try --hidden-dim 256", "50/1000 (5.0%) recent SPS 100 "
+                "learning starts in 0:00:01 last episodic return -", "200/1000 (20.0%) recent SPS 2 ETA 0:06:40 "
+                "last episodic return 3.0"],
+            b: ["# 2026-12-24 12:00:00 new: python sf_sc.py", "50/1000 (5.0%) recent SPS 100 learning starts in "
+                "0:00:01 last episodic return -"]}
+    warned = set()
+    for run, lines in logs.items():
+        (tmp_path / run.name).mkdir()
+        (tmp_path / run.name / "log.txt").write_text("\n".join(lines) + "\n")
+        sweep.news(run, tmp_path / run.name, p, warned)
+    sweep.news(a, tmp_path / a.name, p, warned)  # read again: said once
+    assert capsys.readouterr().err.splitlines() == [
+        f"sweep: {a.name}: warning: paper-scale networks on the CPU: roughly 1:00:00 for 1000 steps; for a CPU run "
+        f"try --hidden-dim 256 [the sweep's 3 sf_sc runs left: roughly 1:30:00 on 2 workers]"]
+    assert p.live == {a: (800, 2)}  # b is still in its random-action phase
+    # a: 800 steps at its own 2 SPS = 400 s; b and c at sf_sc's 0.5 s a step less b's 10 s: 490 + 500; 2 workers
+    assert p.line(running=2, now=p.start + 10).endswith("ETA 0:11:35")
+    p.finished(a, ok=True, now=p.start + 500)  # a finished run's pace takes over: 0.5 s a step
+    assert p.live == {} and p.line(running=1, now=p.start + 500).endswith("ETA 0:08:20")
+
+
+def test_sweep_refuses_a_runs_dir_it_cannot_write_before_any_work(tmp_path, capsys):
+    (tmp_path / "file").write_text("")
+    for runs_dir, where in (("/proc/runs", "/proc"), (str(tmp_path / "file" / "runs"), str(tmp_path / "file"))):
+        assert sweep.main(["--scripts", "td3", "--env-ids", "cheetah", "--seeds", "1", "--runs-dir", runs_dir]) == 2
+        err = capsys.readouterr().err
+        assert err.startswith(f"error: --runs-dir {runs_dir}: cannot make a folder in {where} (") and (
+            err.count("\n") == 1), err
+    assert "(required without a TOML grid)" in " ".join(sweep_help().split())
+
+
+def sweep_help():
+    import contextlib
+    import io
+
+    text = io.StringIO()
+    with contextlib.redirect_stdout(text), pytest.raises(SystemExit):
+        sweep.parse_args(["--help"])
+    return text.getvalue()
+
+
 # Statistics ------------------------------------------------------------------------------------------------------
 def test_bootstrap_ci_by_hand():
     # two seeds: the resampled means are 1, 1.5, 2 (prob. 1/4, 1/2, 1/4): the 2.5 / 97.5 percentiles are 1 and 2
