@@ -166,6 +166,26 @@ def test_a_signalled_job_checkpoints_its_run_and_requeues_itself_at_once(stepper
 
 
 @pytest.mark.slow
+def test_local_slurm_up_refuses_while_jobs_are_queued(tmp_path):
+    """`local.sh up` restarts the daemons without their job state: with jobs in the queue it refuses (--force: go
+    on), before it installs or stops anything. Stand-ins for squeue (two jobs) and id (not root: were the refusal
+    gone, up would stop at its root check here rather than restart this machine's Slurm)."""
+    for name, text in (("squeue", "echo 12; echo 13"), ("id", "echo 1000")):
+        (tmp_path / name).write_text(f"#!/bin/sh\n{text}\n")
+        (tmp_path / name).chmod(0o755)
+    env = {**os.environ, "PATH": f"{tmp_path}:{os.environ['PATH']}"}
+
+    def up(*flags):
+        return subprocess.run(["bash", str(LOCAL_SH), "up", *flags], env=env, capture_output=True, text=True)
+
+    proc = up()
+    assert proc.returncode == 2 and proc.stderr.splitlines() == [
+        "local.sh: 2 jobs queued or running (squeue); up would drop them: wait, scancel them, or up --force"]
+    proc = up("--force", "--user-signal")  # past the guard, to the root check (the stand-in id is not root)
+    assert proc.returncode == 1 and "run as root" in proc.stderr
+
+
+@pytest.mark.slow
 def test_a_cancelled_job_checkpoints_its_run_and_does_not_requeue(stepper, tmp_path):
     """scancel sends SIGTERM too, but the job is COMPLETING then: a checkpoint for a rerun, no requeue."""
     algos, env, log = stepper

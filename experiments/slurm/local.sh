@@ -4,6 +4,7 @@
 #
 #   experiments/slurm/local.sh up                # install (apt) if needed, write the config, start munge + Slurm
 #   experiments/slurm/local.sh up --user-signal  # the same with SlurmctldParameters=preempt_send_user_signal
+#                                                # (up refuses while jobs are queued or running; --force drops them)
 #   experiments/slurm/local.sh user-signal on|off  # preempt_send_user_signal in the running Slurm (reconfigure)
 #   experiments/slurm/local.sh status            # sinfo and squeue
 #   experiments/slurm/local.sh down              # stop the daemons (by their pid files)
@@ -103,8 +104,20 @@ start_munge() {
 }
 
 up() {
-    local params=""
-    [ "${1:-}" = "--user-signal" ] && params=yes
+    local params="" force="" arg jobs
+    for arg in "$@"; do
+        case "$arg" in
+            --user-signal) params=yes ;;
+            --force) force=yes ;;
+            *) echo "local.sh: up takes --user-signal and --force, not $arg" >&2; exit 2 ;;
+        esac
+    done
+    # a running Slurm's queue: up restarts the daemons without their job state (slurmctld -c), which drops it
+    jobs=$(squeue -h -o %i 2>/dev/null | wc -l) || jobs=0
+    if [ "$jobs" -gt 0 ] && [ -z "$force" ]; then
+        echo "local.sh: $jobs jobs queued or running (squeue); up would drop them: wait, scancel them, or up --force" >&2
+        exit 2
+    fi
     [ "$(id -u)" = 0 ] || die "run as root (it installs packages and starts daemons)"
     install
     stop_pid /run/slurmd.pid
@@ -147,5 +160,5 @@ case "${1:-}" in
     user-signal) user_signal "${2:-}" ;;
     down) down ;;
     status) sinfo; squeue ;;
-    *) echo "usage: $0 up [--user-signal] | status | down" >&2; exit 2 ;;
+    *) echo "usage: $0 up [--user-signal] [--force] | status | down" >&2; exit 2 ;;
 esac
