@@ -340,7 +340,7 @@ def title(key):
     return f"{env_id}, drift {drift}, {severity}"
 
 
-def plot_curves(ax, data, ylabel, palette=None, names=label):
+def plot_curves(ax, data, ylabel, palette=None, names=label, outside=False):
     palette = palette or dict(zip(data, colors(len(data))))
     for name, d in data.items():
         seeds = len(d["seeds"]) if isinstance(d["seeds"], list) else d["seeds"]
@@ -348,7 +348,8 @@ def plot_curves(ax, data, ylabel, palette=None, names=label):
         ax.fill_between(d["x"], d["low"], d["high"], color=palette[name], alpha=0.2, linewidth=0)
     ax.set_xlabel("env steps")
     ax.set_ylabel(ylabel)
-    ax.legend(fontsize=FONT, title=CI_NOTE, title_fontsize=FONT)
+    where = dict(loc="upper left", bbox_to_anchor=(1.01, 1)) if outside else {}
+    ax.legend(fontsize=FONT, title=CI_NOTE.replace(", band", "\nband"), title_fontsize=FONT, **where)
 
 
 def panels(methods):
@@ -403,9 +404,10 @@ def make_figures(runs, out):
         name = exp_name(key)
         data = curves(methods)
         groups, palette = panels(data), dict(zip(data, colors(len(data))))
-        fig, axes = plt.subplots(1, len(groups), figsize=(6 * len(groups), 4), squeeze=False, sharey=True)
-        for ax, group in zip(axes[0], groups):
-            plot_curves(ax, {m: data[m] for m in group}, "evaluation return", palette)
+        # panels one under another, each legend beside its curves: as wide as one panel, readable where embedded
+        fig, axes = plt.subplots(len(groups), 1, figsize=(8.5, 3.6 * len(groups)), squeeze=False, sharey=True)
+        for ax, group in zip(axes[:, 0], groups):
+            plot_curves(ax, {m: data[m] for m in group}, "evaluation return", palette, outside=True)
             ax.set_title(title(key))
         save(fig, out / f"curves_{name}.png")
         figures[f"curves_{name}.png"] = data

@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 import torch
 
-from util import FAKE_SCRIPT_ARGS, ROOT, user_env
+from util import FAKE_SCRIPT_ARGS, ROOT, load_script, user_env
 
 sys.path.insert(0, str(ROOT / "experiments"))
 import plot  # noqa: E402
@@ -539,6 +539,10 @@ def test_sweep_eta_and_warnings_from_the_running_runs_logs(tmp_path, capsys):
     assert p.line(running=2, now=p.start + 10).endswith("ETA 0:11:35")
     p.finished(a, ok=True, now=p.start + 500)  # a finished run's pace takes over: 0.5 s a step
     assert p.live == {} and p.line(running=1, now=p.start + 500).endswith("ETA 0:08:20")
+    td3 = load_script("td3")  # the lines above are a script's own
+    line = td3.Progress(total=1000, learning_starts=100, step=150).line
+    assert sweep.PROGRESS.match(line(200, 3.0, time.time() + 25)).groups() == ("200", "1000", "2")
+    assert not sweep.PROGRESS.match(td3.Progress(total=1000, learning_starts=100).line(50, None, time.time() + 25))
 
 
 def test_sweep_refuses_a_runs_dir_it_cannot_write_before_any_work(tmp_path, capsys):
