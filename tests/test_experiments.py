@@ -744,7 +744,10 @@ def test_claims_refuse_a_cell_whose_runs_differ_in_flags(tmp_path, capsys):
         "cheetah__td3__2__1002); a cell is one flag set (plot.py draws them apart)"]
 
 
-def test_a_k_sweep_figure_only_for_two_or_more_k_of_one_script(tmp_path):
+def test_a_k_sweep_figure_only_for_two_or_more_k_of_one_script(tmp_path, monkeypatch):
+    import matplotlib.pyplot as plt
+
+    monkeypatch.setattr(plot, "save", lambda fig, path: plt.close(fig))  # the figures' data, not their PNGs
     runs_dir = tmp_path / "runs"
     for seed in (1, 2):  # a Fig. 5 grid: SF and SF + SC at the default K, no K sweep
         fake_cell(runs_dir, "sf", "cheetah", seed, [0.0, 1.0])
@@ -772,7 +775,9 @@ def test_figures_are_readable(tmp_path, monkeypatch):
             fake_cell(runs_dir, script, "fourrooms", seed, [0.0, 1.0], args={"steps_per_task": 100},
                       extra={"steps_to_threshold_length": [40 + 10 * seed, None if script == "dqn" else 60]})
     monkeypatch.setattr(plot, "param_count", lambda r: 15 if r["script"] == "sf" else None)
-    checked, save = [], plot.save
+    import matplotlib.pyplot as plt
+
+    checked = []
 
     def check(fig, path):
         fig.tight_layout()
@@ -797,7 +802,7 @@ def test_figures_are_readable(tmp_path, monkeypatch):
                 legend = ax.get_legend().get_window_extent()
                 assert not any(legend.overlaps(bar.get_window_extent()) for bar in bars)
         checked.append(path.name.split("_")[0])
-        save(fig, path)
+        plt.close(fig)  # checked as drawn; the PNG itself is not needed here
 
     monkeypatch.setattr(plot, "save", check)
     plot.make_figures(plot.load_runs(runs_dir), tmp_path / "out")
