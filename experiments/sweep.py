@@ -437,8 +437,8 @@ def news(run, cell_dir, progress, warned):
             h, m, s, steps = map(int, rough.groups())
             left = [n for r, n in progress.left.items() if r.script == run.script]
             seconds = (h * 3600 + m * 60 + s) / steps * sum(left) / progress.workers
-            total = f" [the sweep's {len(left)} {run.script} runs left: roughly {fmt_time(seconds)} on " \
-                    f"{progress.workers} workers]"
+            workers = f"{progress.workers} worker{'s' * (progress.workers > 1)}"
+            total = f" [the sweep's {len(left)} {run.script} runs left: roughly {fmt_time(seconds)} on {workers}]"
         print(f"sweep: {run.name}: {warning}{total}", file=sys.stderr, flush=True)
 
 
