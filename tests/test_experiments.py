@@ -787,8 +787,8 @@ def test_figures_are_readable(tmp_path, monkeypatch):
         assert all(t.get_fontsize() >= plot.FONT for t in texts), [(path.name, t.get_text()) for t in texts
                                                                    if t.get_fontsize() < plot.FONT]
         for ax in fig.axes:  # the drawn texts (tick labels in view) inside the figure
-            ticks = [t.label1 for axis, (lo, hi) in ((ax.xaxis, sorted(ax.get_xlim())), (ax.yaxis, sorted(ax.get_ylim())))
-                     for t in axis.get_major_ticks() if lo <= t.get_loc() <= hi]
+            views = ((ax.xaxis, sorted(ax.get_xlim())), (ax.yaxis, sorted(ax.get_ylim())))
+            ticks = [t.label1 for axis, (lo, hi) in views for t in axis.get_major_ticks() if lo <= t.get_loc() <= hi]
             for text in [ax.xaxis.label, ax.yaxis.label, ax.title, *ax.texts, *ticks,
                          *(ax.get_legend().get_texts() if ax.get_legend() else [])]:
                 extent = text.get_window_extent()
