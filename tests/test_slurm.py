@@ -209,6 +209,7 @@ def test_a_refused_sbatch_is_one_line_and_leaves_nothing(stepper, tmp_path):
     (bin_dir / "sbatch").write_text(FAIL_SBATCH)
     (bin_dir / "sinfo").write_text("#!/bin/sh\nexit 1\n")  # the request cannot be checked before
     (bin_dir / "squeue").write_text("#!/bin/sh\n")  # an empty queue (not this machine's squeue, if it has one)
+    (bin_dir / "srun").write_text("#!/bin/sh\nexit 1\n")  # submitit looks for it before it submits
     for f in bin_dir.iterdir():
         f.chmod(0o755)
     runs_dir = tmp_path / "runs"
