@@ -424,7 +424,7 @@ def update_actor(data, actor, sf, w, stddev, stddev_clip, actor_optimizer):
     actions = TruncatedNormal(actor(actor_input(data["obs"], w)), stddev).sample(clip=stddev_clip)
     actor_loss = -torch.min(*sf(data["obs"], actions, w.detach())).mean()
     actor_optimizer.zero_grad()
-    actor_loss.backward(inputs=list(actor.parameters()))  # no gradient for the critic's weights
+    actor_loss.backward(inputs=[p for p in actor.parameters() if p.requires_grad])  # none for the critic's weights
     actor_optimizer.step()
     return actor_loss.detach()
 

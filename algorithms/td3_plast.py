@@ -357,7 +357,7 @@ def update_actor(data, actor, qf, stddev, stddev_clip, actor_optimizer):
     actions = TruncatedNormal(actor(data["obs"]), stddev).sample(clip=stddev_clip)
     actor_loss = -torch.min(*qf(data["obs"], actions)).mean()
     actor_optimizer.zero_grad()
-    actor_loss.backward(inputs=list(actor.parameters()))  # no gradient for the critic's weights
+    actor_loss.backward(inputs=[p for p in actor.parameters() if p.requires_grad])  # none for the critic's weights
     actor_optimizer.step()
     return actor_loss.detach()
 
