@@ -4,8 +4,8 @@ Each script runs as a user runs it, one at a time, interleaved (base, method, ba
 a change of machine load hits all of them; SPS is that of each run's training loop once it runs steadily
 (training_sps: from TensorBoard wall times, start-up, the first updates, where --compile compiles, and the final
 evaluation left out; a short four-rooms run spends a large part of its wall time starting up). Each round gives
-a ratio method / base of two runs side by side; printed: the median over rounds, its min and max, and every
-round's ratio.
+a ratio method / base of two runs side by side; printed: the median over rounds, its min and max, every
+round's ratio, and the ratio of each config's fastest run (best of the rounds: what other load disturbs least).
 
 Families (the config every run of a family shares):
   bodies     cheetah, hidden 256, batch 256 (--hidden-dim, --batch-size), learning from step 1000, one evaluation
@@ -141,7 +141,8 @@ def main():
         ratios = [m / b for m, b in zip(results[method], results[base])]
         print(f"  {label[method]:28s} / {label[base]:16s} = {statistics.median(ratios):.3f} median of rounds "
               f"(min {min(ratios):.3f}, max {max(ratios):.3f}; rounds {' '.join(f'{r:.3f}' for r in ratios)}); "
-              f"median SPS {statistics.median(results[method]):.1f} / {statistics.median(results[base]):.1f}")
+              f"median SPS {statistics.median(results[method]):.1f} / {statistics.median(results[base]):.1f}; best "
+              f"{max(results[method]):.1f} / {max(results[base]):.1f} = {max(results[method]) / max(results[base]):.3f}")
 
 
 if __name__ == "__main__":
