@@ -105,6 +105,8 @@ class Args:
     """minibatch size sampled from the replay memory"""
     hidden_dim: int = 1024
     """width of every hidden layer (actor, feature-task net, SF heads)"""
+    init: Literal["orthogonal", "pytorch"] = "orthogonal"
+    """initial weights: the authors' (every Linear orthogonal, biases 0) or PyTorch's default (docs/continuous.md)"""
     n_step: int = 3
     """n of the n-step returns (built at sampling time; never across an episode end)"""
     learning_starts: int = 5000
@@ -192,6 +194,7 @@ def parse_args(argv=None):
         if not (run_dir / "checkpoint.pt").is_file():
             raise ValueError(f"--resume {args.resume}: no checkpoint.pt in that folder")
         checkpoint = torch.load(run_dir / "checkpoint.pt", weights_only=False)
+        checkpoint["args"].setdefault("init", "pytorch")  # saved before --init: PyTorch's default init
         args = Args(**{**checkpoint["args"], "progress": args.progress, "resume": args.resume})
     if args.total_timesteps is None:
         args.total_timesteps = paper_budget(args.env_id)
@@ -249,6 +252,17 @@ class ReplayBuffer:
         for name in self.ARRAYS:
             getattr(self, name)[: len(state[name])] = state[name].numpy()
         self.pos, self.full, self.rng.bit_generator.state = state["pos"], state["full"], state["rng"]
+
+def weight_init(net, init):
+    """init "orthogonal": the authors' utils.weight_init, every nn.Linear weight orthogonal (gain 1) and its bias 0,
+    LayerNorm left at weight 1, bias 0; "pytorch": PyTorch's default init, untouched. Returns net."""
+    for module in net.modules():
+        if init == "orthogonal" and isinstance(module, nn.Linear):
+            nn.init.orthogonal_(module.weight)
+            if module.bias is not None:
+                nn.init.zeros_(module.bias)
+    return net
+
 
 class SFNetwork(nn.Module):
     """The SF side: feature-task net [obs, w/|w|, a] -> h (phi = h/|h|) and twin SF heads h -> psi_i."""
@@ -494,8 +508,8 @@ if __name__ == "__main__":
         env.action_space.seed(args.seed)
         obs_dim, act_dim = env.observation_space.shape[0], env.action_space.shape[0]
 
-        actor = Actor(obs_dim + args.feature_dim, act_dim, args.hidden_dim).to(device)
-        sf = SFNetwork(obs_dim, act_dim, args.feature_dim, args.hidden_dim).to(device)
+        actor = weight_init(Actor(obs_dim + args.feature_dim, act_dim, args.hidden_dim), args.init).to(device)
+        sf = weight_init(SFNetwork(obs_dim, act_dim, args.feature_dim, args.hidden_dim), args.init).to(device)
         w = nn.Parameter(torch.randn(args.feature_dim, device=device))  # reward weights, N(0, I)
         target_heads = copy.deepcopy(sf.heads)  # no target feature net, no target actor
         q_optimizer = optim.Adam(list(sf.parameters()), lr=args.learning_rate,

@@ -113,6 +113,8 @@ class Args:
     """minibatch size sampled from the replay memory"""
     hidden_dim: int = 1024
     """width of every hidden layer (actor, feature-task net, SF heads)"""
+    init: Literal["orthogonal", "pytorch"] = "orthogonal"
+    """initial weights: the authors' (every Linear orthogonal, biases 0) or PyTorch's default (docs/continuous.md)"""
     n_step: int = 3
     """n of the n-step returns (built at sampling time; never across an episode end)"""
     learning_starts: int = 5000
@@ -232,6 +234,7 @@ def parse_args(argv=None):
         if not (run_dir / "checkpoint.pt").is_file():
             raise ValueError(f"--resume {args.resume}: no checkpoint.pt in that folder")
         checkpoint = torch.load(run_dir / "checkpoint.pt", weights_only=False)
+        checkpoint["args"].setdefault("init", "pytorch")  # saved before --init: PyTorch's default init
         checkpoint["args"].setdefault("chain", "paper")  # saved before --chain: the paper chain
         args = Args(**{**checkpoint["args"], "progress": args.progress, "resume": args.resume})
     if args.total_timesteps is None:
@@ -290,6 +293,17 @@ class ReplayBuffer:
         for name in self.ARRAYS:
             getattr(self, name)[: len(state[name])] = state[name].numpy()
         self.pos, self.full, self.rng.bit_generator.state = state["pos"], state["full"], state["rng"]
+
+def weight_init(net, init):
+    """init "orthogonal": the authors' utils.weight_init, every nn.Linear weight orthogonal (gain 1) and its bias 0,
+    LayerNorm left at weight 1, bias 0; "pytorch": PyTorch's default init, untouched. Returns net."""
+    for module in net.modules():
+        if init == "orthogonal" and isinstance(module, nn.Linear):
+            nn.init.orthogonal_(module.weight)
+            if module.bias is not None:
+                nn.init.zeros_(module.bias)
+    return net
+
 
 class SFNetwork(nn.Module):
     """The SF side: feature-task net [obs, w/|w|, a] -> h (phi = h/|h|) and twin SF heads h -> psi_i."""
@@ -591,24 +605,24 @@ if __name__ == "__main__":
         env.action_space.seed(args.seed)
         obs_dim, act_dim = env.observation_space.shape[0], env.action_space.shape[0]
 
-        actor = Actor(obs_dim + args.feature_dim, act_dim, args.hidden_dim).to(device)
-        sf = SFNetwork(obs_dim, act_dim, args.feature_dim, args.hidden_dim).to(device)
+        actor = weight_init(Actor(obs_dim + args.feature_dim, act_dim, args.hidden_dim), args.init).to(device)
+        sf = weight_init(SFNetwork(obs_dim, act_dim, args.feature_dim, args.hidden_dim), args.init).to(device)
         w = nn.Parameter(torch.randn(args.feature_dim, device=device))  # reward weights, N(0, I)
         target_heads = copy.deepcopy(sf.heads)  # no target feature net, no target actor
         q_optimizer = optim.Adam(list(sf.parameters()), lr=args.learning_rate,
                                  capturable=args.cudagraphs)  # Adam's step count on the GPU, for CUDA graphs
         actor_optimizer = optim.Adam(list(actor.parameters()), lr=args.learning_rate, capturable=args.cudagraphs)
         w_optimizer = optim.Adam([w], lr=args.w_learning_rate, capturable=args.cudagraphs)
-        init = ([list(SFNetwork(obs_dim, act_dim, args.feature_dim, args.hidden_dim).parameters())
-                 for _ in range(args.num_consolidation_variables - 1)]
+        init = ([list(weight_init(SFNetwork(obs_dim, act_dim, args.feature_dim, args.hidden_dim), args.init)
+                      .parameters()) for _ in range(args.num_consolidation_variables - 1)]
                 if args.chain == "authors" and args.independent_init else None)  # u_2..u_K: fresh nets
         consolidation = Consolidation(list(sf.parameters()), args.num_consolidation_variables, args.g12, args.c1,
                                       args.consolidation_lr, backflow=False,  # the SF side; not w
                                       fused=args.compile,  # --compile: the chain step as one compiled pass
                                       chain=args.chain, scaling=args.capacity_scaling, recall_mask=args.recall_mask,
                                       clip=args.consolidation_clip, init=init)
-        sf.recall = Recall(sf, consolidation, args.feature_dim, args.attention_dim, args.attention_gain,
-                           recall_scale(args)).to(device)  # psi_recalled everywhere below: TD loss, target, actor
+        sf.recall = weight_init(Recall(sf, consolidation, args.feature_dim, args.attention_dim, args.attention_gain,
+                                       recall_scale(args)), args.init).to(device)  # psi_recalled everywhere below
         q_optimizer.add_param_group({"params": list(sf.recall.parameters())})  # trained by the TD loss (L_psi)
         rb = ReplayBuffer(args.buffer_size, obs_dim, act_dim, args.n_step, args.gamma, args.seed)
         stateful = dict(actor=actor, sf=sf, target_heads=target_heads,

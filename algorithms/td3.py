@@ -106,6 +106,8 @@ class Args:
     """minibatch size sampled from the replay memory"""
     hidden_dim: int = 1024
     """width of every hidden layer (actor and critic)"""
+    init: Literal["orthogonal", "pytorch"] = "orthogonal"
+    """initial weights: the authors' (every Linear orthogonal, biases 0) or PyTorch's default (docs/continuous.md)"""
     n_step: int = 3
     """n of the n-step returns (built at sampling time; never across an episode end)"""
     learning_starts: int = 5000
@@ -175,6 +177,7 @@ def parse_args(argv=None):
         if not (run_dir / "checkpoint.pt").is_file():
             raise ValueError(f"--resume {args.resume}: no checkpoint.pt in that folder")
         checkpoint = torch.load(run_dir / "checkpoint.pt", weights_only=False)
+        checkpoint["args"].setdefault("init", "pytorch")  # saved before --init: PyTorch's default init
         args = Args(**{**checkpoint["args"], "progress": args.progress, "resume": args.resume})
     if args.total_timesteps is None:
         args.total_timesteps = paper_budget(args.env_id)
@@ -230,6 +233,17 @@ class ReplayBuffer:
         for name in self.ARRAYS:
             getattr(self, name)[: len(state[name])] = state[name].numpy()
         self.pos, self.full, self.rng.bit_generator.state = state["pos"], state["full"], state["rng"]
+
+def weight_init(net, init):
+    """init "orthogonal": the authors' utils.weight_init, every nn.Linear weight orthogonal (gain 1) and its bias 0,
+    LayerNorm left at weight 1, bias 0; "pytorch": PyTorch's default init, untouched. Returns net."""
+    for module in net.modules():
+        if init == "orthogonal" and isinstance(module, nn.Linear):
+            nn.init.orthogonal_(module.weight)
+            if module.bias is not None:
+                nn.init.zeros_(module.bias)
+    return net
+
 
 class Critic(nn.Module):
     """Twin Q heads on one trunk (Yarats et al. 2021, states): [obs, a] -> Linear -> LayerNorm -> Tanh, then
@@ -449,8 +463,8 @@ if __name__ == "__main__":
         env.action_space.seed(args.seed)
         obs_dim, act_dim = env.observation_space.shape[0], env.action_space.shape[0]
 
-        actor = Actor(obs_dim, act_dim, args.hidden_dim).to(device)
-        qf = Critic(obs_dim, act_dim, args.hidden_dim).to(device)
+        actor = weight_init(Actor(obs_dim, act_dim, args.hidden_dim), args.init).to(device)
+        qf = weight_init(Critic(obs_dim, act_dim, args.hidden_dim), args.init).to(device)
         qf_target = copy.deepcopy(qf)  # the target critic only: the target action comes from the live actor
         q_optimizer = optim.Adam(list(qf.parameters()), lr=args.learning_rate,
                                  capturable=args.cudagraphs)  # Adam's step count on the GPU, for CUDA graphs

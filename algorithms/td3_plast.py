@@ -110,6 +110,8 @@ class Args:
     """minibatch size sampled from the replay memory"""
     hidden_dim: int = 1024
     """width of every hidden layer (actor and critic)"""
+    init: Literal["orthogonal", "pytorch"] = "orthogonal"
+    """initial weights: the authors' (every Linear orthogonal, biases 0) or PyTorch's default (docs/continuous.md)"""
     n_step: int = 3
     """n of the n-step returns (built at sampling time; never across an episode end)"""
     learning_starts: int = 5000
@@ -187,6 +189,7 @@ def parse_args(argv=None):
         if not (run_dir / "checkpoint.pt").is_file():
             raise ValueError(f"--resume {args.resume}: no checkpoint.pt in that folder")
         checkpoint = torch.load(run_dir / "checkpoint.pt", weights_only=False)
+        checkpoint["args"].setdefault("init", "pytorch")  # saved before --init: PyTorch's default init
         args = Args(**{**checkpoint["args"], "progress": args.progress, "resume": args.resume})
     if args.total_timesteps is None:
         args.total_timesteps = paper_budget(args.env_id)
@@ -246,11 +249,11 @@ class ReplayBuffer:
 class InjectedHead(nn.Module):
     """sg(h_theta(x)) + h_theta1'(x) - sg(h_theta2'(x)): theta (the old last layer) and theta2' = theta1' frozen."""
 
-    def __init__(self, theta, theta1=None):
+    def __init__(self, theta, theta1=None, init="orthogonal"):
         super().__init__()
         self.theta = theta.requires_grad_(False)
-        if theta1 is None:  # a fresh draw of nn.Linear's default init, the base networks' init
-            theta1 = nn.Linear(theta.in_features, theta.out_features, device=theta.weight.device)
+        if theta1 is None:  # a fresh draw of the base networks' init (--init)
+            theta1 = weight_init(nn.Linear(theta.in_features, theta.out_features, device=theta.weight.device), init)
         self.theta1 = copy.deepcopy(theta1).requires_grad_(True)
         self.theta2 = copy.deepcopy(theta1).requires_grad_(False)
 
@@ -260,17 +263,28 @@ class InjectedHead(nn.Module):
         return old + (self.theta1(x) - theta2)  # theta1' - theta2' is exactly 0 at the injection
 
 
-def inject(networks):
-    """Inject the last nn.Linear of each (net, its target net: same theta1', optimizer); returns the online heads."""
+def inject(networks, init="orthogonal"):
+    """Inject the last nn.Linear of each (net, its target net: same theta1' (`init`), optimizer); the online heads."""
     heads = []
     for net, target, optimizer in networks:
         name = [name for name, module in net.named_modules() if isinstance(module, nn.Linear)][-1]
         parent, _, child = name.rpartition(".")
-        heads.append(head := InjectedHead(net.get_submodule(name)))
+        heads.append(head := InjectedHead(net.get_submodule(name), init=init))
         net.get_submodule(parent).register_module(child, head)
         target.get_submodule(parent).register_module(child, InjectedHead(target.get_submodule(name), head.theta1))
         optimizer.add_param_group({"params": list(head.theta1.parameters())})  # Adam skips theta, theta2' (no grad)
     return heads
+
+
+def weight_init(net, init):
+    """init "orthogonal": the authors' utils.weight_init, every nn.Linear weight orthogonal (gain 1) and its bias 0,
+    LayerNorm left at weight 1, bias 0; "pytorch": PyTorch's default init, untouched. Returns net."""
+    for module in net.modules():
+        if init == "orthogonal" and isinstance(module, nn.Linear):
+            nn.init.orthogonal_(module.weight)
+            if module.bias is not None:
+                nn.init.zeros_(module.bias)
+    return net
 
 
 class Critic(nn.Module):
@@ -491,8 +505,8 @@ if __name__ == "__main__":
         env.action_space.seed(args.seed)
         obs_dim, act_dim = env.observation_space.shape[0], env.action_space.shape[0]
 
-        actor = Actor(obs_dim, act_dim, args.hidden_dim).to(device)
-        qf = Critic(obs_dim, act_dim, args.hidden_dim).to(device)
+        actor = weight_init(Actor(obs_dim, act_dim, args.hidden_dim), args.init).to(device)
+        qf = weight_init(Critic(obs_dim, act_dim, args.hidden_dim), args.init).to(device)
         qf_target = copy.deepcopy(qf)  # the target critic only: the target action comes from the live actor
         q_optimizer = optim.Adam(list(qf.parameters()), lr=args.learning_rate,
                                  capturable=args.cudagraphs)  # Adam's step count on the GPU, for CUDA graphs
@@ -529,7 +543,7 @@ if __name__ == "__main__":
 
         if checkpoint:  # everything as it was at the end of the checkpoint's step, the running episode included
             if checkpoint["loop"]["injected"]:  # the injected structure first: the state dicts below fill it
-                injected = bool(inject(networks))
+                injected = bool(inject(networks, args.init))
             for name, obj in stateful.items():
                 obj.load_state_dict(checkpoint[name])
             env.unwrapped.load_state_dict(checkpoint["env"])
@@ -614,7 +628,7 @@ if __name__ == "__main__":
                 eval_time += time.time() - eval_start
 
             if not injected and global_step >= injection_step:  # paper Appendix "Plasticity Injection Model"
-                injected = bool(inject(networks))
+                injected = bool(inject(networks, args.init))
                 print(f"plasticity injection at the end of step {global_step}", file=sys.stderr, flush=True)
             if checkpoint_due or stop_requested:  # a periodic one at an episode's end, Ctrl-C's at any step
                 next_checkpoint = (global_step // every + 1) * every if checkpoint_due else next_checkpoint

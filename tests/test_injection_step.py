@@ -17,7 +17,7 @@ RUNS = {
     "td3_plast": [*CONTINUOUS_ARGS, "--total-timesteps", "1100", "--injection-fraction", "0.8"],
 }
 INJECTION = {"dqn_plast": 100, "td3_plast": 880}  # both after learning starts (30, 700)
-INJECT = "injected = bool(inject(networks))"
+INJECT = "injected = bool(inject(networks"  # the call, with or without its arguments after `networks`
 
 
 def outputs(name, ns):

@@ -60,7 +60,7 @@ def test_sc_script_is_its_base_plus_the_method(base, method):
     assert len(removed) + len(added) <= limit, f"diff {base} {method}: {len(removed) + len(added)} lines"
     added_text = "\n".join(text for _, text in added)
     marks = ("class EWC:", "ewc.add_penalty_grad()") if "_ewc" in method else ("Consolidation(", "consolidation.step()")
-    marks = ("class InjectedHead(", "inject(networks)") if "_plast" in method else marks
+    marks = ("class InjectedHead(", "inject(networks") if "_plast" in method else marks
     marks = ("class ContinualBackprop:", "cbp.step(") if "_cbp" in method else marks
     marks = ("class Recall(", "torch.func.vmap(", "backflow=False") if "_xattn" in method else marks
     assert all(mark in added_text for mark in marks)  # the method is what it shows
