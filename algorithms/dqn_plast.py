@@ -132,6 +132,8 @@ class Args:
     """width of the encoder's output layer, rep = ReLU(Linear(feature_dim))"""
     hidden_dim: int = 256
     """width of the hidden layers of the Q head"""
+    init: Literal["lecun", "pytorch"] = "lecun"
+    """initial weights: the authors' (flax's default, LeCun normal, biases 0) or PyTorch's (docs/fourrooms.md)"""
     hidden_layers: int = 2
     """number of hidden_dim-wide layers of the Q head after the encoder (the authors' code: 1)"""
 
@@ -209,6 +211,7 @@ def parse_args(argv=None):
         if not (run_dir / "checkpoint.pt").is_file():
             raise ValueError(f"--resume {args.resume}: no checkpoint.pt in that folder")
         checkpoint = torch.load(run_dir / "checkpoint.pt", weights_only=False)
+        checkpoint["args"].setdefault("init", "pytorch")  # saved before --init: PyTorch's default init
         args = Args(**{**checkpoint["args"], "progress": args.progress, "resume": args.resume})
     if args.total_timesteps is None:
         args.total_timesteps = len(args.tasks) * args.steps_per_task
@@ -332,6 +335,19 @@ class ReplayBuffer:
 # ----------------------------------------------------------------------------------------------------------
 # Networks
 # ----------------------------------------------------------------------------------------------------------
+def weight_init(net, init):
+    """init "lecun": the authors' init (flax's default), every nn.Linear and nn.Conv2d weight LeCun normal (a normal
+    truncated at 2 std, variance 1 / fan_in, as jax's lecun_normal) and its bias 0; "pytorch": PyTorch's default
+    init, untouched. Returns net."""
+    for module in net.modules():
+        if init == "lecun" and isinstance(module, (nn.Linear, nn.Conv2d)):
+            std = (1 / module.weight[0].numel()) ** 0.5 / 0.87962566103423978  # the truncation's variance correction
+            nn.init.trunc_normal_(module.weight, std=std, a=-2 * std, b=2 * std)
+            if module.bias is not None:
+                nn.init.zeros_(module.bias)
+    return net
+
+
 class Encoder(nn.Module):
     """4 x (32 filters, 3x3; strides 2, 1, 1, 1; padding 1 as the authors' SAME) on pixels / 255, then
     rep = ReLU(Linear(feature_dim)) (docs/fourrooms.md, "Implementation details")."""
@@ -374,11 +390,11 @@ class QNetwork(nn.Module):
 class InjectedHead(nn.Module):
     """sg(h_theta(x)) + h_theta1'(x) - sg(h_theta2'(x)): theta (the old last layer) and theta2' = theta1' frozen."""
 
-    def __init__(self, theta, theta1=None):
+    def __init__(self, theta, init, theta1=None):
         super().__init__()
         self.theta = theta.requires_grad_(False)
-        if theta1 is None:  # a fresh draw of nn.Linear's default init, the base networks' init
-            theta1 = nn.Linear(theta.in_features, theta.out_features, device=theta.weight.device)
+        if theta1 is None:  # a fresh draw of the base networks' init (--init)
+            theta1 = weight_init(nn.Linear(theta.in_features, theta.out_features, device=theta.weight.device), init)
         self.theta1 = copy.deepcopy(theta1).requires_grad_(True)
         self.theta2 = copy.deepcopy(theta1).requires_grad_(False)
 
@@ -388,15 +404,16 @@ class InjectedHead(nn.Module):
         return old + (self.theta1(x) - theta2)  # theta1' - theta2' is exactly 0 at the injection
 
 
-def inject(networks):
-    """Inject the last nn.Linear of each (net, its target net: same theta1', optimizer); returns the online heads."""
+def inject(networks, init):
+    """Inject the last nn.Linear of each (net, its target net: same theta1' (`init`), optimizer); the online heads."""
     heads = []
     for net, target, optimizer in networks:
         name = [name for name, module in net.named_modules() if isinstance(module, nn.Linear)][-1]
         parent, _, child = name.rpartition(".")
-        heads.append(head := InjectedHead(net.get_submodule(name)))
+        heads.append(head := InjectedHead(net.get_submodule(name), init))
         net.get_submodule(parent).register_module(child, head)
-        target.get_submodule(parent).register_module(child, InjectedHead(target.get_submodule(name), head.theta1))
+        target.get_submodule(parent).register_module(child, InjectedHead(target.get_submodule(name), init,
+                                                                         head.theta1))
         optimizer.add_param_group({"params": list(head.theta1.parameters())})  # Adam skips theta, theta2' (no grad)
     return heads
 
@@ -596,7 +613,8 @@ if __name__ == "__main__":
         env.action_space.seed(args.seed)
         obs_shape, n_actions = env.observation_space.shape, int(env.action_space.n)  # a Python int, for torch.compile
 
-        q_network = QNetwork(obs_shape, n_actions, args.feature_dim, args.hidden_dim, args.hidden_layers).to(device)
+        q_network = weight_init(QNetwork(obs_shape, n_actions, args.feature_dim, args.hidden_dim, args.hidden_layers),
+                                args.init).to(device)
         target_network = copy.deepcopy(q_network)
         optimizer = torch.optim.Adam(q_network.parameters(), lr=args.learning_rate,
                                      capturable=args.cudagraphs)  # Adam's step count on the GPU, for CUDA graphs
@@ -626,7 +644,7 @@ if __name__ == "__main__":
 
         if checkpoint:  # everything as it was at the end of the checkpoint's step, the running episode included
             if checkpoint["loop"]["injected"]:  # the injected structure first: the state dicts below fill it
-                injected = bool(inject(networks))
+                injected = bool(inject(networks, args.init))
             for name, obj in stateful.items():
                 obj.load_state_dict(checkpoint[name])
             env.unwrapped.load_state_dict(checkpoint["env"])
@@ -724,7 +742,7 @@ if __name__ == "__main__":
                 eval_time += time.time() - eval_start
 
             if not injected and global_step >= injection_step:  # paper Appendix "Plasticity Injection Model"
-                injected = bool(inject(networks))
+                injected = bool(inject(networks, args.init))
                 print(f"plasticity injection at the end of step {global_step}", file=sys.stderr, flush=True)
             if checkpoint_due or stop_requested:  # a periodic one at an episode's end, Ctrl-C's at any step
                 next_checkpoint = (global_step // every + 1) * every if checkpoint_due else next_checkpoint

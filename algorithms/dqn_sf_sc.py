@@ -135,6 +135,8 @@ class Args:
     """width of the encoder's output layer rep = ReLU(Linear(feature_dim)): the dimension of phi, psi and w"""
     hidden_dim: int = 256
     """width of the hidden layer of the SF head [rep, w] -> hidden_dim -> |A| * feature_dim"""
+    init: Literal["lecun", "pytorch"] = "lecun"
+    """initial weights: the authors' (flax's default, LeCun normal, biases 0) or PyTorch's (docs/fourrooms.md)"""
 
     # Synaptic consolidation (paper Section 4, table "Simple SF with Synaptic Consolidation Hyperparameters")
     num_consolidation_variables: int = 9
@@ -229,6 +231,7 @@ def parse_args(argv=None):
         if not (run_dir / "checkpoint.pt").is_file():
             raise ValueError(f"--resume {args.resume}: no checkpoint.pt in that folder")
         checkpoint = torch.load(run_dir / "checkpoint.pt", weights_only=False)
+        checkpoint["args"].setdefault("init", "pytorch")  # saved before --init: PyTorch's default init
         checkpoint["args"].setdefault("chain", "paper")  # saved before --chain: the paper chain
         args = Args(**{**checkpoint["args"], "progress": args.progress, "resume": args.resume})
     if args.total_timesteps is None:
@@ -353,6 +356,19 @@ class ReplayBuffer:
 # ----------------------------------------------------------------------------------------------------------
 # Networks
 # ----------------------------------------------------------------------------------------------------------
+def weight_init(net, init):
+    """init "lecun": the authors' init (flax's default), every nn.Linear and nn.Conv2d weight LeCun normal (a normal
+    truncated at 2 std, variance 1 / fan_in, as jax's lecun_normal) and its bias 0; "pytorch": PyTorch's default
+    init, untouched. Returns net."""
+    for module in net.modules():
+        if init == "lecun" and isinstance(module, (nn.Linear, nn.Conv2d)):
+            std = (1 / module.weight[0].numel()) ** 0.5 / 0.87962566103423978  # the truncation's variance correction
+            nn.init.trunc_normal_(module.weight, std=std, a=-2 * std, b=2 * std)
+            if module.bias is not None:
+                nn.init.zeros_(module.bias)
+    return net
+
+
 class Encoder(nn.Module):
     """4 x (32 filters, 3x3; strides 2, 1, 1, 1; padding 1 as the authors' SAME) on pixels / 255, then
     rep = ReLU(Linear(feature_dim)) (docs/fourrooms.md, "Implementation details")."""
@@ -611,12 +627,13 @@ if __name__ == "__main__":
         env.action_space.seed(args.seed)
         obs_shape, n_actions = env.observation_space.shape, int(env.action_space.n)  # a Python int, for torch.compile
 
-        sf_network = SFNetwork(obs_shape, n_actions, args.feature_dim, args.hidden_dim).to(device)
+        sf_network = weight_init(SFNetwork(obs_shape, n_actions, args.feature_dim, args.hidden_dim),
+                                 args.init).to(device)
         target_network = copy.deepcopy(sf_network)
         optimizer = torch.optim.Adam(sf_network.parameters(), lr=args.learning_rate,
                                      capturable=args.cudagraphs)  # Adam's step count on the GPU, for CUDA graphs
-        init = ([list(SFNetwork(obs_shape, n_actions, args.feature_dim, args.hidden_dim).parameters())
-                 for _ in range(args.num_consolidation_variables - 1)]
+        init = ([list(weight_init(SFNetwork(obs_shape, n_actions, args.feature_dim, args.hidden_dim), args.init)
+                      .parameters()) for _ in range(args.num_consolidation_variables - 1)]
                 if args.chain == "authors" and args.independent_init else None)  # u_2..u_K: fresh nets
         consolidation = Consolidation(list(sf_network.parameters()), args.num_consolidation_variables, args.g12,
                                       args.c1, args.consolidation_lr, fused=args.compile,  # after the deepcopy; not w

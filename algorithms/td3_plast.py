@@ -249,7 +249,7 @@ class ReplayBuffer:
 class InjectedHead(nn.Module):
     """sg(h_theta(x)) + h_theta1'(x) - sg(h_theta2'(x)): theta (the old last layer) and theta2' = theta1' frozen."""
 
-    def __init__(self, theta, theta1=None, init="orthogonal"):
+    def __init__(self, theta, init, theta1=None):
         super().__init__()
         self.theta = theta.requires_grad_(False)
         if theta1 is None:  # a fresh draw of the base networks' init (--init)
@@ -263,15 +263,16 @@ class InjectedHead(nn.Module):
         return old + (self.theta1(x) - theta2)  # theta1' - theta2' is exactly 0 at the injection
 
 
-def inject(networks, init="orthogonal"):
+def inject(networks, init):
     """Inject the last nn.Linear of each (net, its target net: same theta1' (`init`), optimizer); the online heads."""
     heads = []
     for net, target, optimizer in networks:
         name = [name for name, module in net.named_modules() if isinstance(module, nn.Linear)][-1]
         parent, _, child = name.rpartition(".")
-        heads.append(head := InjectedHead(net.get_submodule(name), init=init))
+        heads.append(head := InjectedHead(net.get_submodule(name), init))
         net.get_submodule(parent).register_module(child, head)
-        target.get_submodule(parent).register_module(child, InjectedHead(target.get_submodule(name), head.theta1))
+        target.get_submodule(parent).register_module(child, InjectedHead(target.get_submodule(name), init,
+                                                                         head.theta1))
         optimizer.add_param_group({"params": list(head.theta1.parameters())})  # Adam skips theta, theta2' (no grad)
     return heads
 

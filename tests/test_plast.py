@@ -57,25 +57,31 @@ def ids(tensors):
 # ---------------------------------------------------------------------------------------------------------------
 # The injected head
 # ---------------------------------------------------------------------------------------------------------------
-def test_injected_head_is_the_old_layer_plus_a_fresh_zero_correction(td3):
+@pytest.mark.parametrize("init", ["orthogonal", "pytorch"])
+def test_injected_head_is_the_old_layer_plus_a_fresh_zero_correction(td3, init):
     torch.manual_seed(0)
     old = nn.Linear(4, 3)
-    head = td3.InjectedHead(old)
+    head = td3.InjectedHead(old, init)
     x = torch.randn(5, 4)
     assert head.theta is old and not any(p.requires_grad for p in (*head.theta.parameters(), *head.theta2.parameters()))
     assert all(p.requires_grad for p in head.theta1.parameters())
     assert_same(params(head.theta1), params(head.theta2))  # theta1' = theta2' ...
     assert head.theta1.weight.data_ptr() != head.theta2.weight.data_ptr()  # ... as two copies
     assert not torch.equal(head.theta1.weight, old.weight)  # a fresh draw, not the old layer
-    bound = 1 / math.sqrt(4)  # nn.Linear's default init: U(-1/sqrt(fan_in), 1/sqrt(fan_in))
-    assert head.theta1.weight.abs().max() <= bound and head.theta1.bias.abs().max() <= bound
+    if init == "pytorch":
+        bound = 1 / math.sqrt(4)  # nn.Linear's default init: U(-1/sqrt(fan_in), 1/sqrt(fan_in))
+        assert head.theta1.weight.abs().max() <= bound and head.theta1.bias.abs().max() <= bound
+    else:  # the authors': orthogonal rows (3 <= 4), bias 0
+        w = head.theta1.weight.detach()
+        torch.testing.assert_close(w @ w.T, torch.eye(3), rtol=0, atol=1e-6)
+        assert not head.theta1.bias.any()
     torch.testing.assert_close(head(x), old(x), rtol=0, atol=0)
 
 
 def test_the_trunk_gradient_comes_through_theta1_alone(dqn):
     """sg(h_theta(x)) and sg(h_theta2'(x)): the features x get d/dx h_theta1'(x) only, theta and theta2' nothing."""
     torch.manual_seed(0)
-    head = dqn.InjectedHead(nn.Linear(4, 3))
+    head = dqn.InjectedHead(nn.Linear(4, 3), "pytorch")
     with torch.no_grad():
         head.theta1.weight.add_(1.0)  # theta1' != theta2', as after some learning
     x = torch.randn(5, 4, requires_grad=True)
@@ -126,7 +132,7 @@ def test_td3_injection_leaves_q_the_action_and_the_targets_unchanged(td3):
     data = batch()
     td3_update(td3, nets, q_optimizer, actor_optimizer, data)  # not at the init: trained heads
     before = td3_outputs(td3, nets, data)
-    heads = td3.inject(networks)
+    heads = td3.inject(networks, "pytorch")
     assert len(heads) == 3 and len(heads_of(*nets.values())) == 5  # the actor, both Q heads and the target's
     assert_same(td3_outputs(td3, nets, data), before)  # bit for bit
     for (net, target, _), head in zip(networks, heads):  # the target's theta1' = theta2' is the online one's
@@ -137,13 +143,13 @@ def test_td3_injection_leaves_q_the_action_and_the_targets_unchanged(td3):
 
 def test_td3_inject_actor_off_injects_the_critics_only(td3):
     nets, networks, *_ = td3_setup(td3)
-    td3.inject(networks[:2])  # what the default (no --inject-actor) builds
+    td3.inject(networks[:2], "pytorch")  # what the default (no --inject-actor) builds
     assert not heads_of(nets["actor"]) and len(heads_of(*nets.values())) == 4
 
 
 def test_td3_after_injection_theta_and_theta2_stay_bit_identical_while_theta1_learns(td3):
     nets, networks, q_optimizer, actor_optimizer = td3_setup(td3)
-    heads = td3.inject(networks)
+    heads = td3.inject(networks, "pytorch")
     targets = heads_of(nets["qf_target"])
     kept, learning = frozen(heads), theta1(heads)
     trunks = params(nets["actor"].trunk, nets["actor"].policy[0], nets["qf"].trunk, *[h[0] for h in nets["qf"].heads])
@@ -170,7 +176,7 @@ def test_the_optimizer_steps_theta1_from_a_fresh_adam_state_and_keeps_the_trunk_
     trunk = nets["qf"].trunk[0].weight
     trunk_moment = q_optimizer.state[trunk]["exp_avg"].clone()
     groups = len(q_optimizer.param_groups)
-    head1, head2, actor_head = td3.inject(networks)
+    head1, head2, actor_head = td3.inject(networks, "pytorch")
     assert len(q_optimizer.param_groups) == groups + 2 and len(actor_optimizer.param_groups) == 2
     assert ids(q_optimizer.param_groups[-2]["params"]) == ids(head1.theta1.parameters())
     assert ids(q_optimizer.param_groups[-1]["params"]) == ids(head2.theta1.parameters())
@@ -193,7 +199,7 @@ def test_the_optimizer_steps_theta1_from_a_fresh_adam_state_and_keeps_the_trunk_
 def test_an_injected_state_loads_into_a_freshly_injected_network(td3):
     """What --resume does with a checkpoint taken after the injection: build the injected structure, then load."""
     nets, networks, q_optimizer, actor_optimizer = td3_setup(td3)
-    td3.inject(networks)
+    td3.inject(networks, "pytorch")
     td3_update(td3, nets, q_optimizer, actor_optimizer, batch(seed=1))
     saved = {name: copy.deepcopy(net.state_dict()) for name, net in nets.items()}
     saved_optimizers = copy.deepcopy((q_optimizer.state_dict(), actor_optimizer.state_dict()))
@@ -201,7 +207,7 @@ def test_an_injected_state_loads_into_a_freshly_injected_network(td3):
     other, other_networks, other_q, other_actor = td3_setup(td3)
     with pytest.raises(RuntimeError, match="theta1"):  # the base structure cannot hold an injected state
         copy.deepcopy(other["qf"]).load_state_dict(saved["qf"])
-    td3.inject(other_networks)
+    td3.inject(other_networks, "pytorch")
     for name, net in other.items():
         net.load_state_dict(saved[name])
     other_q.load_state_dict(saved_optimizers[0])
@@ -238,7 +244,7 @@ def test_dqn_injection_leaves_every_q_value_the_greedy_action_and_the_target_unc
         before = [q(data.observations), target(data.observations), dqn.td_target(data, q, target)]
     acting = epsilon_greedy(q, data.observations, 0.3, seed=4)
     assert len(set(acting)) > 1
-    (head,) = dqn.inject([(q, target, optimizer)])
+    (head,) = dqn.inject([(q, target, optimizer)], "pytorch")
     (target_head,) = heads_of(target)
     assert heads_of(q) == [head] and q.head[-1] is head and target.head[-1] is target_head
     assert_same(params(target_head.theta1, target_head.theta2), params(head.theta1, head.theta1))
@@ -252,7 +258,7 @@ def test_dqn_injection_leaves_every_q_value_the_greedy_action_and_the_target_unc
 
 def test_dqn_after_injection_theta_and_theta2_stay_bit_identical_while_theta1_learns(dqn):
     q, target, optimizer = dqn_setup(dqn)
-    heads = dqn.inject([(q, target, optimizer)])
+    heads = dqn.inject([(q, target, optimizer)], "pytorch")
     assert ids(optimizer.param_groups[-1]["params"]) == ids(heads[0].theta1.parameters())
     kept, learning, encoder = frozen(heads), theta1(heads), params(q.encoder)
     for step in range(4):

@@ -21,7 +21,7 @@ EDITABLE = {  # (base, sibling): the base lines (by a piece of their text) that 
     ("sf.py", "sf_ewc.py"): ("def update_sf(", "= update_sf(", 84),  # + fisher_grad: L_psi is 0.5 mse, F needs mse
     ("dqn.py", "dqn_ewc.py"): ("def update_q(", "= update_q(", 71),
     ("dqn_sf.py", "dqn_sf_ewc.py"): ("def update_sf(", "= update_sf(", 71),
-    ("td3.py", "td3_plast.py"): (60,),  # no base line edited; InjectedHead and inject(): ~25 lines
+    ("td3.py", "td3_plast.py"): (61,),  # no base line edited; InjectedHead and inject(): ~26 lines
     ("dqn.py", "dqn_plast.py"): (60,),
     ("td3.py", "td3_cbp.py"): (64,),  # the ContinualBackprop class: ~36 lines; no base line edited
     ("dqn.py", "dqn_cbp.py"): (64,),
