@@ -1,6 +1,7 @@
 """Learning goes the right way: each family's own update functions, on a tiny task built here whose answer is
-known, end near that answer after a few hundred updates, from a start far from it (seconds each). A flipped
-loss sign, a target without (or with a wrong) discount, a policy gradient the wrong way round cannot get there.
+known, end near that answer after a few hundred updates, from a start far from it (seconds each; the networks
+drawn with the scripts' default `--init`, the authors'). A flipped loss sign, a target without (or with a wrong)
+discount, a policy gradient the wrong way round cannot get there.
 
 - four rooms (dqn.py, dqn_sf.py): a two-state chain of pixel observations through the scripts' replay memory;
   Q* is known exactly (gamma = 0.5).
@@ -61,7 +62,7 @@ def train_chain(module, q_values, update, rb, updates=300):
 def test_dqn_learns_q_star_of_the_chain():
     dqn = load_script("dqn")
     rb, states, _ = chain_memory(dqn)
-    q = dqn.QNetwork(OBS, 2, 16, 32, 1)
+    q = dqn.weight_init(dqn.QNetwork(OBS, 2, 16, 32, 1), dqn.Args.init)  # the script's default init
     target = copy.deepcopy(q)
     optimizer = torch.optim.Adam(q.parameters(), lr=3e-3)
 
@@ -84,7 +85,7 @@ def test_dqn_learns_q_star_of_the_chain():
 def test_dqn_sf_learns_q_star_of_the_chain_through_psi_and_w():
     dqn_sf = load_script("dqn_sf")
     rb, states, ends = chain_memory(dqn_sf)
-    net = dqn_sf.SFNetwork(OBS, 2, 16, 32)
+    net = dqn_sf.weight_init(dqn_sf.SFNetwork(OBS, 2, 16, 32), dqn_sf.Args.init)  # the script's default init
     w = nn.Parameter(F.normalize(torch.rand(16), dim=0))
     target = copy.deepcopy(net)
     optimizer, w_optimizer = torch.optim.Adam(net.parameters(), lr=3e-3), torch.optim.Adam([w], lr=2e-2)
@@ -155,7 +156,8 @@ def check_continuous(policy, q1, start_policy, start_q):
 
 def test_td3_critics_and_actor_solve_the_two_step_task():
     td3 = load_script("td3")
-    actor, qf = start_far(td3.Actor(3, 1, 32)), td3.Critic(3, 1, 32)
+    actor = start_far(td3.weight_init(td3.Actor(3, 1, 32), td3.Args.init))  # the script's default init
+    qf = td3.weight_init(td3.Critic(3, 1, 32), td3.Args.init)
     qf_target = copy.deepcopy(qf)  # no target actor: the target action is a sample of the live actor
     q_optimizer = torch.optim.Adam(qf.parameters(), lr=2e-3)
     actor_optimizer = torch.optim.Adam(actor.parameters(), lr=2e-3)
@@ -175,8 +177,8 @@ def test_td3_critics_and_actor_solve_the_two_step_task():
 def test_sf_heads_w_and_actor_solve_the_two_step_task():
     sf_ = load_script("sf")
     feature_dim = 8
-    sf = sf_.SFNetwork(3, 1, feature_dim, 32)
-    actor = start_far(sf_.Actor(3 + feature_dim, 1, 32))
+    sf = sf_.weight_init(sf_.SFNetwork(3, 1, feature_dim, 32), sf_.Args.init)  # the script's default init
+    actor = start_far(sf_.weight_init(sf_.Actor(3 + feature_dim, 1, 32), sf_.Args.init))
     w = nn.Parameter(F.normalize(torch.rand(feature_dim), dim=0))
     target_heads = copy.deepcopy(sf.heads)  # no target actor, no target feature net
     q_optimizer = torch.optim.Adam(sf.parameters(), lr=2e-3)
