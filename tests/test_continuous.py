@@ -559,7 +559,9 @@ def test_compile_gives_the_plain_numbers(script, tmp_path):
     """--compile: the same update functions under torch.compile, its compile time reported and left out of SPS.
     A short run (150 updates), as in tests/test_compile_sf.py: over the smoke run's 750 updates the few-ulp
     differences of the compiled kernels (LayerNorm's among them) reach the env's trajectory (1e-3 apart)."""
-    short = [*TINY, "--total-timesteps", "800", "--drift", "periodic"]  # later flags win in tyro
+    # PyTorch's init: under the authors' (the default) the values logged at update 100 already differ by up to
+    # 6e-4 relative (2026-12-24: actor loss 0.029, Q 0.115), against 4e-5 here; the compiled functions are the same
+    short = [*TINY, "--total-timesteps", "800", "--drift", "periodic", "--init", "pytorch"]  # later flags win in tyro
     runs = {mode: start_script(script, [*short, *extra], tmp_path / mode)
             for mode, extra in (("plain", []), ("compiled", ["--compile"]))}
     for process in runs.values():
