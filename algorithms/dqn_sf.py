@@ -67,7 +67,7 @@ class Args:
     cudagraphs: bool = False
     """if toggled, also replay the compiled updates as CUDA graphs (mode "reduce-overhead"; CUDA only)"""
     threads: int = 1
-    """torch's CPU threads (0: torch's default, one a core); more gain nothing here (docs/benchmarks.md#threads)"""
+    """torch's CPU threads (0: torch's default, one a core: faster for a lone wide net; docs/benchmarks.md#threads)"""
     track: bool = False
     """if toggled, this experiment will be tracked with Weights and Biases (needs `pip install wandb`)"""
     wandb_project_name: str = "fast-slow-sf"
