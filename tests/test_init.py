@@ -14,7 +14,7 @@ import dataclasses
 import pytest
 import torch
 import torch.nn as nn
-from inprocess import Script, Stop, line_after, main_loop_first_line
+from inprocess import Script, Stop, line_after, until_the_loop
 from util import load_script
 
 pytestmark = pytest.mark.usefixtures("one_thread")  # tests/conftest.py
@@ -47,16 +47,7 @@ def argv(name, init, tmp_path):
 
 def set_up(name, init, tmp_path, monkeypatch):
     """The namespace at the first line of the main loop: every network built, nothing trained."""
-    script, line, ns = Script(name, monkeypatch), main_loop_first_line(name), {}
-
-    def watcher(namespace, lineno):
-        if lineno == line:
-            ns.update(namespace)
-            raise Stop
-
-    script.watch(watcher)
-    script.run(argv(name, init, tmp_path))
-    return ns
+    return until_the_loop(name, argv(name, init, tmp_path), monkeypatch)
 
 
 @pytest.fixture(scope="module")
