@@ -212,8 +212,8 @@ class Consolidation:
         self._masks, self._bounds = {}, None  # per mask state: (mask tensor, coef tensor); carried distance bounds
         self.fallbacks = 0  # authors' fused steps that ran the plain sweep because a clip might bind
         self.fused = fused
-        self._rows = self.hidden.unbind(0)  # u_2..u_K as separate inputs: the compiler then fuses per column
         self._urows = self._u.unbind(0)  # u_1..u_K, views made once (the plain sweep indexes them 3 times a move)
+        self._rows = self._urows[1:]  # u_2..u_K as separate inputs: the compiler then fuses per column
         self._sq_distances, self._sq_distance = fused_sq_distances, fused_sq_distance  # the clip's bounds
         if fused:  # the same step as one compiled pass over the chain, in place
             self._fused_step = compiled(fused_step if chain == "paper" else fused_authors_step)

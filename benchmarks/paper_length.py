@@ -43,7 +43,7 @@ def measure(root, script, argv, workdir):
                        check=True, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
         (run_dir,) = Path(runs).iterdir()
         summary = json.loads((run_dir / "summary.json").read_text())
-        points = [e for e in scalar_points(run_dir, "drift/value")]
+        points = scalar_points(run_dir, "drift/value")
         steady = [e for e in points if e.step >= START + 1000]
         per_eval = summary["eval_time_s"] / len(summary["eval_steps"])
         inside = sum(steady[0].step <= s < steady[-1].step for s in summary["eval_steps"])  # evals in the span
