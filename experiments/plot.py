@@ -19,13 +19,14 @@ numbers behind every figure.
     python experiments/plot.py runs.json --out figures/paper      # the same figures from that file
     python experiments/plot.py runs.json --seeds 2 3 4 --out figs  # only some seeds (a pilot's left out)
 
-An export holds each run's cell, summary (machine paths left out) and attention series, and nothing else: a few
-kB a run, so a sweep's results travel (and can be committed) without its run folders and checkpoints.
+An export holds each run's cell, summary (machine paths left out), provenance (the commits it ran, its start and
+end, its resumes: from the sweep's launches.jsonl) and attention series, and nothing else: a few kB a run, so a sweep's results travel (and can be committed) without its run folders and checkpoints.
 """
 import argparse
 import json
 import logging
 import sys
+import time
 from collections import defaultdict
 from pathlib import Path
 
@@ -119,8 +120,26 @@ def load_runs(runs_dir):
         name = manifest.get("name", run_dir.parent.name) if manifest else run_dir.name  # the cell, else the run
         runs.append(dict(dir=run_dir, name=name, summary=summary, args=args, script=script,
                          flag_set=flag_set, env_id=args.get("env_id", "?"), drift=args.get("drift", "?"),
-                         severity=args.get("severity", "?"), seed=args.get("seed")))
+                         severity=args.get("severity", "?"), seed=args.get("seed"),
+                         provenance=provenance(run_dir.parent / "launches.jsonl", path)))
     return name_methods(runs)
+
+
+def provenance(launches_path, summary_path):
+    """A run's commits, start, end and resumes, from the sweep's launches of its cell (the last fresh launch and
+    the resumes after it: an earlier run folder went to stale/) and the time its summary was written; None for a
+    run no sweep launched."""
+    try:
+        launches = [json.loads(line) for line in Path(launches_path).read_text().splitlines() if line.strip()]
+    except (OSError, ValueError):
+        return None
+    fresh = [i for i, launch in enumerate(launches) if launch.get("what") != "resume"]
+    launches = launches[fresh[-1]:] if fresh else launches
+    if not launches:
+        return None
+    end = time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime(Path(summary_path).stat().st_mtime))
+    return dict(commits=list(dict.fromkeys(launch.get("commit") for launch in launches)), start=launches[0]["time"],
+                end=end, resumes=sum(launch.get("what") == "resume" for launch in launches))
 
 
 def name_methods(runs):
@@ -142,7 +161,7 @@ def export(runs, path):
         args = {k: v for k, v in run["args"].items() if k not in MACHINE_ARGS}
         summary = {k: v for k, v in run["summary"].items() if k != "args"}
         records.append({**{k: run[k] for k in CELL_FIELDS}, "summary": summary, "args": args,
-                        "attention": attention_series(run)})
+                        "provenance": run.get("provenance"), "attention": attention_series(run)})
     Path(path).parent.mkdir(parents=True, exist_ok=True)
     Path(path).write_text(json.dumps(dict(runs=sorted(records, key=lambda r: r["name"])), indent=0))
     return len(records)

@@ -262,6 +262,27 @@ def prepare(run, cell_dir):
         shutil.move(str(latest), str(cell_dir / "stale" / latest.name))
 
 
+LAUNCHES = "launches.jsonl"  # one line a launch of the cell: {"time", "what": new | resume | rerun, "commit"}
+RUN_FILES = ("algorithms", "envs.py", "consolidation.py")  # what a run executes: a change there makes it "+dirty"
+
+
+def utc_now():
+    return time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())
+
+
+def commit():
+    """The repository's HEAD, with "+dirty" where the files a run executes differ from it; None without git."""
+    def git(*args):
+        return subprocess.run(["git", "-C", str(ROOT), *args], capture_output=True, text=True, check=True,
+                              timeout=30).stdout.strip()
+    try:
+        head = git("rev-parse", "HEAD")
+        dirty = git("status", "--porcelain", "--untracked-files=no", "--", *RUN_FILES)
+    except (OSError, subprocess.SubprocessError):
+        return None
+    return head + ("+dirty" if dirty else "")
+
+
 class CellBusy(RuntimeError):
     """Another sweep or job runs this cell now (it holds the lock on its log.txt)."""
 
@@ -283,6 +304,8 @@ def launch(run, cell_dir, algorithms_dir, threads=None, ignore=(signal.SIGUSR2,)
         log.close()
         raise
     cmd, what = command(run, cell_dir, algorithms_dir)
+    with open(cell_dir / LAUNCHES, "a") as f:  # the export's provenance of each run: its commit, start and resumes
+        f.write(json.dumps(dict(time=utc_now(), what=what, commit=commit())) + "\n")
     env = dict(os.environ)
     if threads:
         env.update(OMP_NUM_THREADS=str(threads), MKL_NUM_THREADS=str(threads))

@@ -809,6 +809,20 @@ def test_figures_are_readable(tmp_path, monkeypatch):
     assert set(checked) == {"curves", "auc", "steps", "k", "attention", "capacity", "samples", "throughput"}
 
 
+def test_a_runs_provenance_counts_the_launches_since_its_own_fresh_one(tmp_path):
+    lines = [dict(time="2026-01-01T00:00:00Z", what="new", commit="a"),  # the run folder now in stale/
+             dict(time="2026-01-01T01:00:00Z", what="resume", commit="a"),
+             dict(time="2026-01-02T00:00:00Z", what="rerun", commit="b"),  # this run's folder
+             dict(time="2026-01-02T01:00:00Z", what="resume", commit="b+dirty"),
+             dict(time="2026-01-02T02:00:00Z", what="resume", commit="b")]
+    (tmp_path / "launches.jsonl").write_text("".join(json.dumps(line) + "\n" for line in lines))
+    (tmp_path / "summary.json").write_text("{}")
+    os.utime(tmp_path / "summary.json", (1767322800, 1767322800))  # 2026-01-02T03:00:00Z
+    assert plot.provenance(tmp_path / "launches.jsonl", tmp_path / "summary.json") == dict(
+        commits=["b", "b+dirty"], start="2026-01-02T00:00:00Z", end="2026-01-02T03:00:00Z", resumes=2)
+    assert plot.provenance(tmp_path / "none.jsonl", tmp_path / "summary.json") is None  # launched by hand
+
+
 def test_an_export_holds_no_paths_and_gives_the_same_figures_as_the_run_folders(tmp_path, monkeypatch):
     runs_dir = tmp_path / "runs"
     fake_runs(runs_dir)
@@ -905,6 +919,13 @@ def test_sweep_reruns_only_the_killed_run_and_resumes_it(fake, tmp_path, backend
     third = subprocess.run(sweep_cmd(algos, runs_dir, *extra, "--dry-run"), cwd=ROOT, env=env, capture_output=True,
                            text=True, timeout=60)
     assert "to run: 0 runs" in third.stdout and third.stdout.count("done ") == 4
+    assert plot.main([str(runs_dir), "--export", str(tmp_path / "runs.json")]) == 0  # each run's provenance
+    records = {r["name"]: r["provenance"] for r in json.loads((tmp_path / "runs.json").read_text())["runs"]}
+    head = subprocess.run(["git", "rev-parse", "HEAD"], cwd=ROOT, capture_output=True, text=True).stdout.strip()
+    assert {name: p["resumes"] for name, p in records.items()} == {
+        name: int(name == killed.name) for name in records} and len(records) == 4
+    for p in records.values():
+        assert len(p["commits"]) == 1 and p["commits"][0].split("+")[0] == head and p["start"] <= p["end"]
 
 
 SBATCH = """#!/bin/sh
