@@ -306,6 +306,69 @@ def test_reproduction_grid_pilot_first_then_blocks_in_priority_order():
         without_steps(r) == flags[reproduction_cell(r)] for r in probe)
 
 
+def test_length_grid_runs_the_papers_schedule_in_the_pages_order():
+    """docs/reproduction_length.md: every 2M-step cell at the paper's schedule (period 250,000, a mass every 10
+    episodes, replay 1M, 10 evaluation episodes every 10,000 steps) with batch = width; the diagnostic at 100,000
+    steps and batch 256; block 5 at take two's flags; the rows in the page's order, each group seed by seed."""
+    runs = sweep.load_grid(ROOT / "experiments" / "reproduction" / "length.toml")
+    take_two = {r.flag_set: r.flags for r in sweep.load_grid(ROOT / "experiments" / "reproduction" /
+                                                            "reproduction.toml")}["cpu"]
+    for r in runs:
+        f = lambda name: sweep.flag_value(r.flags, name, None)  # noqa: E731
+        assert "--save-model" in r.flags or r.flag_set.startswith("cpu"), r.name
+        if r.flag_set.startswith("cpu"):  # block 5: take two's protocol and one flag more
+            assert r.flags[:len(take_two)] == take_two and len(r.flags) - len(take_two) in (1, 2), r.name
+            continue
+        assert (f("drift-period"), f("episodes-per-change"), f("buffer-size"), f("eval-frequency"),
+                f("eval-episodes")) == ("250000", "10", "1000000", "10000", "10"), r.name
+        if r.flag_set.startswith("diag"):
+            assert (sweep.env_steps(r), f("batch-size"), r.script) == (100_000, "256", "td3"), r.name
+        else:
+            assert sweep.env_steps(r) == 2_000_000 and f("batch-size") == f("hidden-dim"), r.name
+    rows = [(r.script, r.flag_set, r.seed) for r in runs]
+    blocks = []
+    for script, flag_set, seed in rows:
+        width = flag_set.split("_")[0]
+        block = ("b5" if flag_set.startswith("cpu") else "b4" if flag_set.startswith("diag")
+                 else "b6" if script not in ("td3", "td3_sc", "sf", "sf_sc") or flag_set != width
+                 else f"{'b3' if script.startswith('sf') else 'b12'}_{width}" + ("_s2" if width == "w256" and
+                                                                                seed == 2 else ""))
+        if not blocks or blocks[-1][0] != block:
+            blocks.append((block, []))
+        blocks[-1][1].append(seed)
+    assert [b for b, _ in blocks] == ["b12_w64", "b12_w128", "b12_w256_s2", "b3_w64", "b4", "b5", "b12_w256",
+                                      "b3_w128", "b6"]  # each in one stretch, in the page's order
+    assert [sorted(set(seeds)) for _, seeds in blocks] == [[2, 3, 4, 5, 6], [2, 3, 4], [2], [2, 3, 4, 5, 6], [2],
+                                                           [2, 3, 4, 5, 6], [3, 4], [2, 3], [2, 3, 4]]
+    assert all(seeds == sorted(seeds) for _, seeds in blocks)  # seed by seed
+    assert len(runs) == 70
+
+
+@pytest.mark.slow
+def test_weight_moves_regenerates_the_initial_networks_and_the_chains_reach(tmp_path):
+    """A run with no update moved no weight (the regenerated init is the run's own, to the bit); a run with updates
+    moved every Linear layer, and its reach is n x lr, through the chain the steady push's share of it."""
+    sys.path.insert(0, str(ROOT / "experiments" / "reproduction"))
+    import weight_moves
+    base = ["--env-id", "cheetah", "--seed", "3", "--hidden-dim", "16", "--batch-size", "16", "--learning-starts",
+            "1000", "--eval-episodes", "1", "--save-model", "--no-progress"]
+    for name, steps in (("still", "1001"), ("moved", "1200")):
+        done = subprocess.run([sys.executable, "algorithms/td3.py", *base, "--total-timesteps", steps,
+                               "--runs-dir", str(tmp_path / name)], cwd=ROOT, capture_output=True, text=True,
+                              env=user_env(), timeout=300)
+        assert done.returncode == 0, done.stderr
+    assert weight_moves.main([str(tmp_path), "--out", str(tmp_path / "moves.json")]) == 0
+    runs = {r["total_timesteps"]: r for r in json.loads((tmp_path / "moves.json").read_text())}
+    still, moved = runs[1001], runs[1200]
+    assert still["n_updates"] == 0 and {row["rms_move"] for row in still["layers"]} == {0.0}
+    assert moved["n_updates"] == 100 and len(moved["layers"]) == 8  # actor 3 Linear layers, critic 1 + 2 x 2
+    share = weight_moves.steady_push_share(9, 100)
+    for row in moved["layers"]:
+        assert row["rms_move"] > 0 and row["unchained_reach"] == pytest.approx(100 * 1e-4)
+        assert row["chained_reach"] == pytest.approx(share * 100 * 1e-4) and 0 < share < 1
+        assert row["ratio"] == pytest.approx(row["rms_move"] / row["chained_reach"])
+
+
 def test_every_claim_names_cells_of_the_reproduction_grid():
     grid = {reproduction_cell(r) for r in sweep.load_grid(ROOT / "experiments" / "reproduction" / "reproduction.toml")}
     assert claims.CELLS <= grid and claims.SF in grid and ("sf_sc", "severe", 3, "authors") in claims.CELLS
