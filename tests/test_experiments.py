@@ -23,6 +23,7 @@ import sweep  # noqa: E402
 
 sys.path.insert(0, str(ROOT / "experiments" / "reproduction"))
 import claims  # noqa: E402
+import length  # noqa: E402
 
 PAPER = ROOT / "experiments" / "paper"
 
@@ -491,6 +492,72 @@ def test_claims_on_hand_made_runs(tmp_path):
     assert d["comparisons"][3]["diffs"] == {2: 1.0, 3: 1.0}  # K = 9 > SF at 400,000 steps: the probe's own pairs
     export.write_text(json.dumps(dict(runs=[claim_run("dqn", "severe", 2, [0.0], env_id="fourrooms")])))
     assert claims.main([str(export)]) == 2 and claims.main([str(tmp_path / "nothing")]) == 2
+
+
+def length_run(script, flag_set, seed, returns, period=100, every=50):
+    """A finished run of the length grid: evaluations every `every` steps, drift cycles of `period` steps."""
+    return dict(dir=None, name=f"{script}__{flag_set}__s{seed}", script=script, flag_set=flag_set, seed=seed,
+                severity="severe", env_id="cheetah", drift="periodic", args=dict(drift_period=period),
+                summary=dict(status="ok", eval_returns=list(map(float, returns)), wall_time_s=600.0,
+                             eval_steps=[every * (i + 1) for i in range(len(returns))]))
+
+
+def test_holm_and_the_paired_p_value_by_hand():
+    # sorted 0.01, 0.03, 0.04 times 3, 2, 1: 0.03, 0.06, 0.04 -> made non-decreasing: 0.03, 0.06, 0.06
+    assert np.allclose(length.holm([0.01, 0.04, 0.03]), [0.03, 0.06, 0.06])
+    assert np.allclose(length.holm([0.5, 0.001]), [0.5, 0.002]) and length.holm([0.9, 0.8]) == [1.0, 1.0]  # 1.6 capped
+    # mean 2, s = 1, n = 3: t = 2 sqrt(3) = 3.4641 on 2 degrees of freedom, two-sided p = 0.07418
+    assert np.isclose(length.paired_p([1.0, 2.0, 3.0]), 0.07418, atol=1e-5)
+    assert length.paired_p([2.0, 2.0]) == 0.0 and length.paired_p([0.0, 0.0]) == 1.0
+    assert length.holm_verdict(-3.0, 0.01) == "not held" and length.holm_verdict(3.0, 0.2) == "inconclusive"
+
+
+def test_length_tables_by_hand(tmp_path):
+    """Four evaluations a run, two drift cycles of two; TD3+SC = TD3 - 1 in cycle 1 and TD3 - 3 (+ the seed's
+    0, 1, 2) in cycle 2; take two's TD3+SC and the K = 5 cell at take two's protocol pair over seeds 2-4."""
+    runs, theirs = [], []
+    for seed in (2, 3, 4):
+        level = 10.0 * seed
+        runs.append(length_run("td3", "w64", seed, [level] * 4))
+        runs.append(length_run("td3_sc", "w64", seed, [level - 1, level - 1] + [level - 3 + seed - 2] * 2))
+        runs.append(length_run("td3_sc", "cpu_k5", seed, [level + seed]))
+        theirs.append(dict(length_run("td3_sc", "cpu", seed, [level]), flag_set="cpu"))
+        theirs.append(dict(length_run("td3_ewc", "cpu", seed, [0.0]), flag_set="cpu"))  # not compared: left out
+    runs.append(length_run("td3", "diag_w64", 2, [1.0]))
+    by_cell = length.cells(runs, theirs, {2, 3, 4})
+    assert ("td3_ewc", "cpu") not in by_cell and len(by_cell[("td3_sc", "cpu")]) == 3
+    rows = {(r["a"], r["b"]): r for r in length.comparisons(by_cell)}
+    b1 = rows[(("td3_sc", "w64"), ("td3", "w64"))]
+    # over the run: (-1 - 1 - 3 - 3) / 4 + (seed - 2) / 2 = -2, -1.5, -1: mean -1.5, s = 0.5, n = 3
+    assert b1["diffs"] == {2: -2.0, 3: -1.5, 4: -1.0} and b1["paired_verdict"] == "not held"
+    assert np.isclose(b1["p"], length.paired_p([-2.0, -1.5, -1.0]))
+    k5 = rows[(("td3_sc", "cpu_k5"), ("td3_sc", "cpu"))]
+    assert k5["diffs"] == {2: 2.0, 3: 3.0, 4: 4.0} and k5["paired_verdict"] == "held"
+    ran = [r for r in rows.values() if r["p"] is not None]
+    assert len(ran) == 2 and all(r["holm"] == pytest.approx(2 * r["p"]) or r["holm"] == r["p"] for r in ran)
+    assert rows[(("td3_sc", "w128"), ("td3", "w128"))]["holm_verdict"] == "pending"  # not run: not in Holm's m
+    gaps = length.gaps_by_cycle(by_cell)
+    assert set(gaps) == {("td3_sc", "w64")}  # the diagnostic has no SC cell; K = 5's base (take two's TD3) is absent
+    c1, c2 = gaps[("td3_sc", "w64")]["cycles"]
+    assert c1["gap"] == (-1.0, -1.0, -1.0) and c2["each"] == {2: -3.0, 3: -2.0, 4: -1.0}
+    assert np.isclose(c2["gap"][0], -2.0) and np.isclose(c2["ratio"], 28 / 30)  # (17 + 28 + 39) / 3 over (20 + 30 + 40) / 3
+    (w,) = length.against_width(by_cell, gaps)
+    assert w["width"] == 64 and w["n"] == 3 and np.isclose(w["gap"][0], -1.5)
+    assert np.isclose(w["last_two"][0], -1.5)  # cycles 1 and 2 are the last two here: the whole run
+    table = length.markdown(by_cell, list(rows.values()), gaps, [w], None)
+    assert "| 1 | TD3+SC (64 / 64) > TD3 (64 / 64) | -1.5 [" in table and "**not held**" in table
+    assert "Holm's correction over the 2 comparisons that ran (of 20)." in table
+    assert "| TD3+SC (64 / 64) | TD3 (64 / 64) | 2 | -2.0 [" in table
+    export = tmp_path / "runs.json"
+    export.write_text(json.dumps(dict(runs=[{k: v for k, v in r.items() if k != "dir"} for r in runs])))
+    (tmp_path / "two.json").write_text(json.dumps(dict(runs=[{k: v for k, v in r.items() if k != "dir"}
+                                                             for r in theirs])))
+    assert length.main([str(export), "--take-two", str(tmp_path / "two.json"), "--seeds", "2", "3", "4", "--out",
+                        str(tmp_path / "results.md"), "--figures", str(tmp_path / "figs")]) == 0
+    assert {p.name for p in (tmp_path / "figs").glob("*.png")} == {
+        "length_paired.png", "length_gap_by_cycle.png", "length_gap_vs_width.png", "length_curves.png"}
+    assert "TD3+SC (K = 5, take two's protocol) > TD3+SC (take two)" in (tmp_path / "results.md").read_text()
+    assert length.main([str(tmp_path / "nothing")]) == 2
 
 
 def test_claims_read_runs_saved_before_the_chain_flag_as_the_paper_chain():
