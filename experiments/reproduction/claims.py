@@ -250,6 +250,29 @@ def short(cell):
     return NAMES.get(script, script) + extra + ("" if severity == SEVERE else f" ({severity})")
 
 
+def paired_panel(ax, comps, names, fontsize=8):
+    """One row a comparison, top down: its per-seed differences (dots) and their mean with the 95 % t interval,
+    green above 0, red below, blue across it; a line at 0."""
+    for i, c in enumerate(comps):
+        y = len(comps) - 1 - i
+        ax.scatter(list(c["diffs"].values()), [y] * len(c["diffs"]), s=12, color="0.4", zorder=3)
+        if c["paired"]:
+            mean, low, high = c["paired"]
+            color = {"held": "tab:green", "not held": "tab:red"}.get(c["paired_verdict"], "tab:blue")
+            ax.errorbar([mean], [y], xerr=[[mean - low], [high - mean]], fmt="D", color=color, capsize=3, ms=5)
+    ax.axvline(0, color="k", linewidth=0.8)
+    ax.set_yticks(range(len(comps)), list(reversed(names)), fontsize=fontsize)
+
+
+def write_out(text, out):
+    """The tables into `out` (its folder made), or on stdout."""
+    if out:
+        Path(out).parent.mkdir(parents=True, exist_ok=True)
+        Path(out).write_text(text)
+    else:
+        print(text)
+
+
 def make_figures(rows, by_cell, out, name):
     """claims_paired_{name}.png: per comparison, the per-seed differences (dots) and their mean with the 95 % t
     interval; claims_curves_{name}.png: one panel per comparison with the two cells' evaluation curves;
@@ -263,16 +286,8 @@ def make_figures(rows, by_cell, out, name):
     comps = [(row["claim"], c) for row in rows for c in row["comparisons"]]
     data = {}
     fig, ax = plt.subplots(figsize=(7, 0.35 * len(comps) + 1.2))
-    for i, (claim, c) in enumerate(comps):
-        y = len(comps) - 1 - i
-        ax.scatter(list(c["diffs"].values()), [y] * len(c["diffs"]), s=12, color="0.4", zorder=3)
-        if c["paired"]:
-            mean, low, high = c["paired"]
-            color = {"held": "tab:green", "not held": "tab:red"}.get(c["paired_verdict"], "tab:blue")
-            ax.errorbar([mean], [y], xerr=[[mean - low], [high - mean]], fmt="D", color=color, capsize=3, ms=5)
-    ax.axvline(0, color="k", linewidth=0.8)
-    ax.set_yticks(range(len(comps)), [f"({claim}) {short(c['a'])} {c['op']} {short(c['b'])}"
-                                      for claim, c in reversed(comps)], fontsize=7)
+    paired_panel(ax, [c for _, c in comps], [f"({claim}) {short(c['a'])} {c['op']} {short(c['b'])}"
+                                            for claim, c in comps], fontsize=7)
     ax.set_xlabel("A - B, mean evaluation return over the run: per seed (dots),\nmean and 95 % t interval "
                   "(green: above 0, red: below 0, blue: neither)", fontsize=7)
     ax.set_title(", ".join(name.split("__")), fontsize=9)
@@ -351,10 +366,7 @@ def main(argv=None):
     text = "\n".join(texts)
     if args.figures:
         (Path(args.figures) / "claims.json").write_text(json.dumps(numbers, indent=1, default=str))
-    if args.out:
-        Path(args.out).write_text(text)
-    else:
-        print(text)
+    write_out(text, args.out)
     return 0
 
 

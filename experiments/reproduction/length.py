@@ -276,15 +276,7 @@ def make_figures(by_cell, rows, gaps, widths, moves, out):
     out.mkdir(parents=True, exist_ok=True)
     data, ran = {}, [r for r in rows if r["diffs"]]
     fig, ax = plt.subplots(figsize=(8, 0.4 * len(ran) + 1.4))
-    for i, r in enumerate(ran):
-        y = len(ran) - 1 - i
-        ax.scatter(list(r["diffs"].values()), [y] * len(r["diffs"]), s=12, color="0.4", zorder=3)
-        if r["paired"]:
-            mean, low, high = r["paired"]
-            color = {"held": "tab:green", "not held": "tab:red"}.get(r["paired_verdict"], "tab:blue")
-            ax.errorbar([mean], [y], xerr=[[mean - low], [high - mean]], fmt="D", color=color, capsize=3, ms=5)
-    ax.axvline(0, color="k", linewidth=0.8)
-    ax.set_yticks(range(len(ran)), [f"{r['block']}: {name(r)}" for r in reversed(ran)], fontsize=8)
+    claims.paired_panel(ax, ran, [f"{r['block']}: {name(r)}" for r in ran])
     ax.set_xlabel("A - B, mean evaluation return over the run: per seed (dots), mean and 95 % t interval\n(green: "
                   "above 0, red: below 0, blue: neither; block 6 (e): attention, fast - slow)", fontsize=8)
     ax.set_title("cheetah, periodic severe drift, the paper's schedule (2M steps) at widths 64-256; "
@@ -376,11 +368,7 @@ def main(argv=None):
     if args.figures:
         numbers = make_figures(by_cell, rows, gaps, widths, moves, Path(args.figures))
         (Path(args.figures) / "length.json").write_text(json.dumps(numbers, indent=1, default=str))
-    if args.out:
-        Path(args.out).parent.mkdir(parents=True, exist_ok=True)
-        Path(args.out).write_text(text)
-    else:
-        print(text)
+    claims.write_out(text, args.out)
     return 0
 
 
