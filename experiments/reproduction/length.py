@@ -297,7 +297,8 @@ def make_figures(by_cell, rows, gaps, widths, moves, out):
     ax.axhline(0, color="k", linewidth=0.8)
     ax.set_xlabel("drift cycle (250,000 env steps each)")
     ax.set_ylabel("SC - base, mean evaluation return in the cycle")
-    ax.legend(fontsize=8, title="mean and 95 % t interval over seeds", title_fontsize=8)
+    if ax.get_legend_handles_labels()[0]:  # none before an SC cell and its base share a seed
+        ax.legend(fontsize=8, title="mean and 95 % t interval over seeds", title_fontsize=8)
     ax.set_title("The gap by drift cycle, at the paper's length (2M steps), widths 64-256 (paper: 1024)", fontsize=9)
     plot.save(fig, out / "length_gap_by_cycle.png")
     data["length_gap_by_cycle.png"] = {label(c): g for c, g in gaps.items() if not c[1].startswith("cpu")}
@@ -311,9 +312,12 @@ def make_figures(by_cell, rows, gaps, widths, moves, out):
                      for b in by_cell[("td3", f"w{w['width']}")] if a["seed"] == b["seed"]]
         left.scatter([w["width"] * 1.06] * len(seeds_gap), seeds_gap, s=12, color="0.4", zorder=3)
     left.axhline(0, color="k", linewidth=0.8)
-    left.set_xscale("log", base=2)
+    for ax in (left, right):  # the widths on a log axis, the paper's 1024 included
+        ax.set_xscale("log", base=2)
+        ax.set_xticks([64, 128, 256, 512, 1024], ["64", "128", "256", "512", "1024"])
+        ax.set_xlim(45, 1450)
     left.set_xlabel("hidden = batch (the paper: 1024)")
-    left.set_ylabel("TD3 + SC - TD3, mean evaluation return over the run")
+    left.set_ylabel("TD3 + SC - TD3\n(mean evaluation return over the run)")
     left.set_title("the gap against width, 2M steps (dots: seeds)", fontsize=9)
     for (width, batch, updates), (rms, ratio) in sorted(critic_moves(moves).items()):
         right.scatter([width], [ratio], marker="o" if updates > 100_000 else "s", color="tab:orange"
@@ -321,9 +325,8 @@ def make_figures(by_cell, rows, gaps, widths, moves, out):
         right.annotate(f"{updates:,} upd., batch {batch}", (width, ratio), fontsize=7, textcoords="offset points",
                        xytext=(4, 4))
     right.axhline(1, color="k", linewidth=0.8, linestyle="--")
-    right.set_xscale("log", base=2)
     right.set_xlabel("hidden")
-    right.set_ylabel("TD3 critic's RMS move / the K = 9 chain's steady-push reach")
+    right.set_ylabel("TD3 critic's RMS move from its init /\nthe K = 9 chain's steady-push reach")
     right.set_title("the diagnostic: how far the base's critic moved", fontsize=9)
     plot.save(fig, out / "length_gap_vs_width.png")
     data["length_gap_vs_width.png"] = dict(widths=widths, moves={str(k): v for k, v in critic_moves(moves).items()})
