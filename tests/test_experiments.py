@@ -939,6 +939,28 @@ def test_figures_are_readable(tmp_path, monkeypatch):
     assert set(checked) == {"curves", "auc", "steps", "k", "attention", "capacity", "samples", "throughput"}
 
 
+def test_the_launch_commit_is_dirty_only_where_a_run_executes_changed_files(tmp_path, monkeypatch):
+    def git(*args):
+        return subprocess.run(["git", "-C", str(tmp_path), *args], capture_output=True, text=True,
+                              check=True).stdout.strip()
+    git("init", "-q")
+    (tmp_path / "algorithms").mkdir()
+    for name in ("algorithms/td3.py", "envs.py", "README.md"):
+        (tmp_path / name).write_text("x = 1\n")
+    git("add", "-A")
+    git("-c", "user.name=t", "-c", "user.email=t@t", "commit", "-qm", "init")
+    monkeypatch.setattr(sweep, "ROOT", tmp_path)
+    head = git("rev-parse", "HEAD")
+    assert sweep.commit() == head
+    (tmp_path / "README.md").write_text("changed\n")  # not a file a run executes
+    (tmp_path / "new.py").write_text("untracked\n")
+    assert sweep.commit() == head
+    (tmp_path / "envs.py").write_text("x = 2\n")
+    assert sweep.commit() == head + "+dirty"
+    monkeypatch.setattr(sweep, "ROOT", tmp_path / "algorithms" / "nowhere")  # no repository: no commit
+    assert sweep.commit() is None
+
+
 def test_a_runs_provenance_counts_the_launches_since_its_own_fresh_one(tmp_path):
     lines = [dict(time="2026-01-01T00:00:00Z", what="new", commit="a"),  # the run folder now in stale/
              dict(time="2026-01-01T01:00:00Z", what="resume", commit="a"),
