@@ -524,6 +524,8 @@ def test_length_tables_by_hand(tmp_path):
         theirs.append(dict(length_run("td3_sc", "cpu", seed, [level]), flag_set="cpu"))
         theirs.append(dict(length_run("td3_ewc", "cpu", seed, [0.0]), flag_set="cpu"))  # not compared: left out
     runs.append(length_run("td3", "diag_w64", 2, [1.0]))
+    runs[0]["provenance"] = dict(commits=["0123456789abc", "fedcba9876543+dirty"], start="2026-12-24T15:11:05Z",
+                                 end="2026-12-24T15:50:06Z", resumes=1)
     by_cell = length.cells(runs, theirs, {2, 3, 4})
     assert ("td3_ewc", "cpu") not in by_cell and len(by_cell[("td3_sc", "cpu")]) == 3
     rows = {(r["a"], r["b"]): r for r in length.comparisons(by_cell)}
@@ -548,6 +550,8 @@ def test_length_tables_by_hand(tmp_path):
     assert "| 1 | TD3+SC (64 / 64) > TD3 (64 / 64) | -1.5 [" in table and "**not held**" in table
     assert "Holm's correction over the 2 comparisons that ran (of 20)." in table
     assert "| TD3+SC (64 / 64) | TD3 (64 / 64) | 2 | -2.0 [" in table
+    assert ("| TD3 (64 / 64) | 2 | 0123456, fedcba9+dirty | 2026-12-24T15:11:05Z | 2026-12-24T15:50:06Z | 1 | 10 |"
+            in table) and table.count("T15:11:05Z") == 1  # the runs without provenance have no row
     export = tmp_path / "runs.json"
     export.write_text(json.dumps(dict(runs=[{k: v for k, v in r.items() if k != "dir"} for r in runs])))
     (tmp_path / "two.json").write_text(json.dumps(dict(runs=[{k: v for k, v in r.items() if k != "dir"}

@@ -263,7 +263,23 @@ def markdown(by_cell, rows, gaps, widths, moves):
                      + ", ".join(f"{r['seed']}: {v:.1f}" for r, v in zip(rs, m))
                      + f" | {fmt(claims.t_ci([r['summary']['eval_returns'][-1] for r in rs]), len(rs))} | "
                      + (f"{np.mean(walls) / 60:.0f}" if walls else "-") + " |")
+    lines += ["", "| run | seed | commits | start (UTC) | end (UTC) | resumes | wall minutes |",
+              "| --- | ---: | --- | --- | --- | ---: | ---: |"]
+    for cell, rs in by_cell.items():
+        for r in sorted(rs, key=lambda r: r["seed"]):
+            p = r.get("provenance")
+            if p is None:  # take two's runs, and runs no sweep launched
+                continue
+            wall = r["summary"].get("wall_time_s")
+            commits = ", ".join(short_commit(c) for c in p["commits"])
+            lines.append(f"| {label(cell)} | {r['seed']} | {commits} | {p['start']} | {p['end']} | {p['resumes']} | "
+                         + (f"{wall / 60:.0f}" if wall else "-") + " |")
     return "\n".join(lines) + "\n"
+
+
+def short_commit(commit):
+    """A launch's commit, 7 hex digits and its "+dirty" mark; "?" where no git told it."""
+    return "?" if not commit else commit[:7] + ("+dirty" if commit.endswith("+dirty") else "")
 
 
 def make_figures(by_cell, rows, gaps, widths, moves, out):
