@@ -542,7 +542,8 @@ def test_length_tables_by_hand(tmp_path):
     assert set(gaps) == {("td3_sc", "w64")}  # the diagnostic has no SC cell; K = 5's base (take two's TD3) is absent
     c1, c2 = gaps[("td3_sc", "w64")]["cycles"]
     assert c1["gap"] == (-1.0, -1.0, -1.0) and c2["each"] == {2: -3.0, 3: -2.0, 4: -1.0}
-    assert np.isclose(c2["gap"][0], -2.0) and np.isclose(c2["ratio"], 28 / 30)  # (17 + 28 + 39) / 3 over (20 + 30 + 40) / 3
+    assert np.isclose(c2["gap"][0], -2.0)
+    assert np.isclose(c2["ratio"], 28 / 30)  # (17 + 28 + 39) / 3 over (20 + 30 + 40) / 3
     (w,) = length.against_width(by_cell, gaps)
     assert w["width"] == 64 and w["n"] == 3 and np.isclose(w["gap"][0], -1.5)
     assert np.isclose(w["last_two"][0], -1.5)  # cycles 1 and 2 are the last two here: the whole run
