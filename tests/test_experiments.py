@@ -310,7 +310,7 @@ def test_reproduction_grid_pilot_first_then_blocks_in_priority_order():
 def test_length_grid_runs_the_papers_schedule_in_the_pages_order():
     """docs/reproduction_length.md: every 2M-step cell at the paper's schedule (period 250,000, a mass every 10
     episodes, replay 1M, 10 evaluation episodes every 10,000 steps) with batch = width; the diagnostic at 100,000
-    steps and batch 256; block 5 at take two's flags; the rows in the page's order, each group seed by seed."""
+    steps and batch 256 (and 64 at 64); block 5 at take two's flags; the rows in the page's order, each group seed by seed."""
     runs = sweep.load_grid(ROOT / "experiments" / "reproduction" / "length.toml")
     take_two = {r.flag_set: r.flags for r in sweep.load_grid(ROOT / "experiments" / "reproduction" /
                                                             "reproduction.toml")}["cpu"]
@@ -323,7 +323,8 @@ def test_length_grid_runs_the_papers_schedule_in_the_pages_order():
         assert (f("drift-period"), f("episodes-per-change"), f("buffer-size"), f("eval-frequency"),
                 f("eval-episodes")) == ("250000", "10", "1000000", "10000", "10"), r.name
         if r.flag_set.startswith("diag"):
-            assert (sweep.env_steps(r), f("batch-size"), r.script) == (100_000, "256", "td3"), r.name
+            batch = f("hidden-dim") if r.flag_set.endswith("_b64") else "256"  # width alone, and batch = width
+            assert (sweep.env_steps(r), f("batch-size"), r.script) == (100_000, batch, "td3"), r.name
         else:
             assert sweep.env_steps(r) == 2_000_000 and f("batch-size") == f("hidden-dim"), r.name
     rows = [(r.script, r.flag_set, r.seed) for r in runs]
@@ -342,7 +343,7 @@ def test_length_grid_runs_the_papers_schedule_in_the_pages_order():
     assert [sorted(set(seeds)) for _, seeds in blocks] == [[2, 3, 4, 5, 6], [2, 3, 4], [2], [2, 3, 4, 5, 6], [2],
                                                            [2, 3, 4, 5, 6], [3, 4], [2, 3], [2, 3, 4]]
     assert all(seeds == sorted(seeds) for _, seeds in blocks)  # seed by seed
-    assert len(runs) == 70
+    assert len(runs) == 71
 
 
 @pytest.mark.slow
