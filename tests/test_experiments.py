@@ -310,7 +310,8 @@ def test_reproduction_grid_pilot_first_then_blocks_in_priority_order():
 def test_length_grid_runs_the_papers_schedule_in_the_pages_order():
     """docs/reproduction_length.md: every 2M-step cell at the paper's schedule (period 250,000, a mass every 10
     episodes, replay 1M, 10 evaluation episodes every 10,000 steps) with batch = width; the diagnostic at 100,000
-    steps and batch 256 (and 64 at 64); block 5 at take two's flags; the rows in the page's order, each group seed by seed."""
+    steps and batch 256 (and 64 at 64); block 5 at take two's flags; the rows in the page's order, each group seed
+    by seed."""
     runs = sweep.load_grid(ROOT / "experiments" / "reproduction" / "length.toml")
     take_two = {r.flag_set: r.flags for r in sweep.load_grid(ROOT / "experiments" / "reproduction" /
                                                             "reproduction.toml")}["cpu"]
