@@ -355,14 +355,16 @@ def test_weight_moves_regenerates_the_initial_networks_and_the_chains_reach(tmp_
     import weight_moves
     base = ["--env-id", "cheetah", "--seed", "3", "--hidden-dim", "16", "--batch-size", "16", "--learning-starts",
             "1000", "--eval-episodes", "1", "--save-model", "--no-progress"]
-    for name, steps in (("still", "1001"), ("moved", "1200")):
-        done = subprocess.run([sys.executable, "algorithms/td3.py", *base, "--total-timesteps", steps,
+    for script, name, steps in (("td3", "still", "1001"), ("td3", "moved", "1200"), ("sf_sc", "sf", "1001")):
+        done = subprocess.run([sys.executable, f"algorithms/{script}.py", *base, "--total-timesteps", steps,
                                "--runs-dir", str(tmp_path / name)], cwd=ROOT, capture_output=True, text=True,
                               env=user_env(), timeout=300)
         assert done.returncode == 0, done.stderr
     assert weight_moves.main([str(tmp_path), "--out", str(tmp_path / "moves.json")]) == 0
-    runs = {r["total_timesteps"]: r for r in json.loads((tmp_path / "moves.json").read_text())}
-    still, moved = runs[1001], runs[1200]
+    runs = {(r["script"], r["total_timesteps"]): r for r in json.loads((tmp_path / "moves.json").read_text())}
+    still, moved, sf = runs[("td3", 1001)], runs[("td3", 1200)], runs[("sf_sc", 1001)]
+    assert {row["network"] for row in sf["layers"]} == {"actor", "sf"}  # its task vector w is not a layer
+    assert {row["rms_move"] for row in sf["layers"]} == {0.0}  # the chain's u_2..u_K drawn after the networks
     assert still["n_updates"] == 0 and {row["rms_move"] for row in still["layers"]} == {0.0}
     assert moved["n_updates"] == 100 and len(moved["layers"]) == 8  # actor 3 Linear layers, critic 1 + 2 x 2
     share = weight_moves.steady_push_share(9, 100)

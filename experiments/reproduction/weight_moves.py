@@ -69,6 +69,8 @@ def moves(run, initial):
     share = steady_push_share(k, n) if n else 0.0
     rows = []
     for network, state in final.items():
+        if not isinstance(state, dict):  # the SF scripts' task vector w, saved beside the networks
+            continue
         for layer, w in state.items():
             if not layer.endswith("weight") or w.dim() != 2:  # Linear layers (LayerNorm's scales are 1-d)
                 continue
