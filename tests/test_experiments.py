@@ -554,6 +554,9 @@ def test_length_tables_by_hand(tmp_path):
     table = length.markdown(by_cell, list(rows.values()), gaps, [w], None)
     assert "| 1 | TD3+SC (64 / 64) > TD3 (64 / 64) | -1.5 [" in table and "**not held**" in table
     assert "Holm's correction over the 2 comparisons that ran (of 20)." in table
+    (missing,) = [line for line in table.splitlines() if line.startswith("Cells with no finished run: ")]
+    assert "SF (128 / 128); SF (64 / 64);" in missing and "TD3 (take two);" in missing  # block 5's other base
+    assert "TD3 (64 / 64)" not in missing and "K = 5" not in missing  # those ran
     assert "| TD3+SC (64 / 64) | TD3 (64 / 64) | 2 | -2.0 [" in table
     assert ("| TD3 (64 / 64) | 2 | 0123456, fedcba9+dirty | 2026-12-24T15:11:05Z | 2026-12-24T15:50:06Z | 1 | 10 |"
             in table) and table.count("T15:11:05Z") == 1  # the runs without provenance have no row

@@ -232,6 +232,9 @@ def markdown(by_cell, rows, gaps, widths, moves):
                      f"**{r['paired_verdict']}** | {p} | {h} | {r['holm_verdict']} |")
     ran = sum(r["p"] is not None for r in rows)
     lines += ["", f"Holm's correction over the {ran} comparisons that ran (of {len(rows)})."]
+    missing = sorted((NAMED | {ATTENTION[1]}) - set(by_cell), key=label)
+    if missing:  # cut by the budget, or not run yet
+        lines += ["", "Cells with no finished run: " + "; ".join(map(label, missing)) + "."]
     lines += [""] + [f"- {line}" for line in shared_facts(rows)] if shared_facts(rows) else []
     lines += ["", "| SC cell | against | cycle | gap: SC - base, 95 % t interval | SC / base |",
               "| --- | --- | ---: | --- | ---: |"]
