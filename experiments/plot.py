@@ -20,17 +20,19 @@ numbers behind every figure.
     python experiments/plot.py runs.json --seeds 2 3 4 --out figs  # only some seeds (a pilot's left out)
 
 An export holds each run's cell, summary (machine paths left out), provenance (the commits it ran, its start and
-end, its resumes: from the sweep's launches.jsonl) and attention series, and nothing else: a few kB a run, so a sweep's results travel (and can be committed) without its run folders and checkpoints.
+end, its resumes: from the sweep's launches.jsonl) and attention series, and nothing else: a few kB a run, so a
+sweep's results travel (and can be committed) without its run folders and checkpoints.
 """
 import argparse
 import json
 import logging
 import sys
-import time
 from collections import defaultdict
 from pathlib import Path
 
 import numpy as np
+
+import sweep  # its launch records give each run's provenance
 
 DEFAULT_SETS = ("default", "paper")
 SC_SCRIPTS = ("sf_sc", "dqn_sf_sc")  # the K sweep's SF+SC scripts; their base SF scripts count as K = 0
@@ -121,7 +123,7 @@ def load_runs(runs_dir):
         runs.append(dict(dir=run_dir, name=name, summary=summary, args=args, script=script,
                          flag_set=flag_set, env_id=args.get("env_id", "?"), drift=args.get("drift", "?"),
                          severity=args.get("severity", "?"), seed=args.get("seed"),
-                         provenance=provenance(run_dir.parent / "launches.jsonl", path)))
+                         provenance=provenance(run_dir.parent / sweep.LAUNCHES, path)))
     return name_methods(runs)
 
 
@@ -137,9 +139,9 @@ def provenance(launches_path, summary_path):
     launches = launches[fresh[-1]:] if fresh else launches
     if not launches:
         return None
-    end = time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime(Path(summary_path).stat().st_mtime))
     return dict(commits=list(dict.fromkeys(launch.get("commit") for launch in launches)), start=launches[0]["time"],
-                end=end, resumes=sum(launch.get("what") == "resume" for launch in launches))
+                end=sweep.utc(Path(summary_path).stat().st_mtime),
+                resumes=sum(launch.get("what") == "resume" for launch in launches))
 
 
 def name_methods(runs):

@@ -266,8 +266,9 @@ LAUNCHES = "launches.jsonl"  # one line a launch of the cell: {"time", "what": n
 RUN_FILES = ("algorithms", "envs.py", "consolidation.py")  # what a run executes: a change there makes it "+dirty"
 
 
-def utc_now():
-    return time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())
+def utc(seconds=None):
+    """A time (default now) as the launches and the export write it: ISO 8601, UTC, to the second."""
+    return time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime(seconds))
 
 
 def commit():
@@ -305,7 +306,7 @@ def launch(run, cell_dir, algorithms_dir, threads=None, ignore=(signal.SIGUSR2,)
         raise
     cmd, what = command(run, cell_dir, algorithms_dir)
     with open(cell_dir / LAUNCHES, "a") as f:  # the export's provenance of each run: its commit, start and resumes
-        f.write(json.dumps(dict(time=utc_now(), what=what, commit=commit())) + "\n")
+        f.write(json.dumps(dict(time=utc(), what=what, commit=commit())) + "\n")
     env = dict(os.environ)
     if threads:
         env.update(OMP_NUM_THREADS=str(threads), MKL_NUM_THREADS=str(threads))

@@ -83,10 +83,6 @@ def cells(runs, take_two=(), seeds=()):
     return {c: plot.one_per_seed(rs, label(c)) for c, rs in sorted(out.items())}
 
 
-def measure(run):
-    return claims.run_measure(run)
-
-
 def paired_p(diffs):
     """Two-sided p-value of the paired t test of mean(diffs) = 0 (n >= 2; all differences equal: 0 or 1)."""
     from scipy.stats import t
@@ -200,18 +196,20 @@ def critic_moves(moves, script="td3"):
 
 
 def against_width(by_cell, gaps, moves=None):
-    """[dict(width, n, gap over the run, ratio, gap over the last two cycles, TD3's critic move at 2M)]."""
+    """[dict(width, n, each seed's gap, gap over the run, ratio, gap over the last two cycles, TD3's critic move at
+    2M)]."""
     rows, moved = [], critic_moves(moves)
     for flag_set, width in WIDTHS.items():
         cell, base = ("td3_sc", flag_set), ("td3", flag_set)
-        a = {r["seed"]: measure(r) for r in by_cell.get(cell, [])}
-        b = {r["seed"]: measure(r) for r in by_cell.get(base, [])}
+        a = {r["seed"]: claims.run_measure(r) for r in by_cell.get(cell, [])}
+        b = {r["seed"]: claims.run_measure(r) for r in by_cell.get(base, [])}
         seeds = sorted(a.keys() & b.keys())
         if not seeds:
             continue
         last = [np.mean([c["each"][s] for c in gaps[cell]["cycles"][-2:]]) for s in seeds] if cell in gaps else []
         move = next((v for (w, bs, _), v in moved.items() if w == width and bs == width), None)
-        rows.append(dict(width=width, n=len(seeds), gap=claims.t_ci([a[s] - b[s] for s in seeds]),
+        each = {s: a[s] - b[s] for s in seeds}
+        rows.append(dict(width=width, n=len(seeds), each=each, gap=claims.t_ci(list(each.values())),
                          ratio=float(np.mean([a[s] for s in seeds]) / np.mean([b[s] for s in seeds])),
                          last_two=claims.t_ci(last) if last else None, critic_move=move))
     return rows
@@ -260,7 +258,7 @@ def markdown(by_cell, rows, gaps, widths, moves):
               "minutes a run (wall) |", "| --- | ---: | --- | --- | --- | ---: |"]
     for cell, rs in by_cell.items():
         rs = sorted(rs, key=lambda r: r["seed"])
-        m = [measure(r) for r in rs]
+        m = [claims.run_measure(r) for r in rs]
         walls = [r["summary"].get("wall_time_s") for r in rs if r["summary"].get("wall_time_s")]
         lines.append(f"| {label(cell)} | {len(rs)} | {fmt(claims.t_ci(m), len(rs))} | "
                      + ", ".join(f"{r['seed']}: {v:.1f}" for r, v in zip(rs, m))
@@ -327,9 +325,7 @@ def make_figures(by_cell, rows, gaps, widths, moves, out):
         mean, low, high = w["gap"]
         left.errorbar([w["width"]], [mean], yerr=[[mean - low], [high - mean]], fmt="D", color="tab:purple",
                       capsize=3)
-        seeds_gap = [measure(a) - measure(b) for a in by_cell[("td3_sc", f"w{w['width']}")]
-                     for b in by_cell[("td3", f"w{w['width']}")] if a["seed"] == b["seed"]]
-        left.scatter([w["width"] * 1.06] * len(seeds_gap), seeds_gap, s=12, color="0.4", zorder=3)
+        left.scatter([w["width"] * 1.06] * w["n"], list(w["each"].values()), s=12, color="0.4", zorder=3)
     left.axhline(0, color="k", linewidth=0.8)
     for ax in (left, right):  # the widths on a log axis, the paper's 1024 included
         ax.set_xscale("log", base=2)
@@ -338,7 +334,8 @@ def make_figures(by_cell, rows, gaps, widths, moves, out):
     left.set_xlabel("hidden = batch (the paper: 1024)")
     left.set_ylabel("TD3 + SC - TD3\n(mean evaluation return over the run)")
     left.set_title("the gap against width, 2M steps (dots: seeds)", fontsize=9)
-    for (width, batch, updates), (rms, ratio) in sorted(critic_moves(moves).items()):
+    moved = critic_moves(moves)
+    for (width, batch, updates), (rms, ratio) in sorted(moved.items()):
         right.scatter([width], [ratio], marker="o" if updates > 100_000 else "s", color="tab:orange"
                       if updates > 100_000 else "tab:blue")
         right.annotate(f"{updates:,} upd., batch {batch}", (width, ratio), fontsize=7, textcoords="offset points",
@@ -348,7 +345,7 @@ def make_figures(by_cell, rows, gaps, widths, moves, out):
     right.set_ylabel("TD3 critic's RMS move from its init /\nthe K = 9 chain's steady-push reach")
     right.set_title("the diagnostic: how far the base's critic moved", fontsize=9)
     plot.save(fig, out / "length_gap_vs_width.png")
-    data["length_gap_vs_width.png"] = dict(widths=widths, moves={str(k): v for k, v in critic_moves(moves).items()})
+    data["length_gap_vs_width.png"] = dict(widths=widths, moves={str(k): v for k, v in moved.items()})
 
     pairs = [(("td3", f), ("td3_sc", f)) for f in WIDTHS] + [(("sf", "w64"), ("sf_sc", "w64"))]
     pairs = [p for p in pairs if all(by_cell.get(c) for c in p)]

@@ -66,7 +66,7 @@ def moves(run, initial):
     final = torch.load(run["dir"] / f"{run['args']['exp_name']}.pt", weights_only=True)
     n, lr = run["summary"]["n_updates"], run["args"]["learning_rate"]
     k = run["args"].get("num_consolidation_variables") or 9
-    share = steady_push_share(k, n) if n else 0.0
+    reach = (steady_push_share(k, n) if n else 0.0) * n * lr
     rows = []
     for network, state in final.items():
         if not isinstance(state, dict):  # the SF scripts' task vector w, saved beside the networks
@@ -75,7 +75,6 @@ def moves(run, initial):
             if not layer.endswith("weight") or w.dim() != 2:  # Linear layers (LayerNorm's scales are 1-d)
                 continue
             rms = float((w - initial[network][layer]).pow(2).mean().sqrt())
-            reach = share * n * lr
             rows.append(dict(network=network, layer=layer, shape=list(w.shape), rms_move=rms,
                              rms_initial=float(initial[network][layer].pow(2).mean().sqrt()),
                              unchained_reach=n * lr, chain_k=k, chained_reach=reach,
