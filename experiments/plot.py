@@ -325,6 +325,11 @@ def attention_series(run):
     """{u_k: [[step, value], ...]} of a run's TensorBoard tags attention/u{k} (an exported run: its copy)."""
     if run["dir"] is None:
         return run.get("attention") or {}
+    return scalar_series(run, "attention/u")
+
+
+def scalar_series(run, prefix):
+    """{tag without its namespace: [[step, value], ...]} of a run folder's TensorBoard tags starting with prefix."""
     from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
     # a resumed run's steps logged after its checkpoint are purged by design (the resume logs them again), which
@@ -333,7 +338,7 @@ def attention_series(run):
     events = EventAccumulator(str(run["dir"]), size_guidance={"scalars": 0})
     events.Reload()
     return {tag.split("/", 1)[1]: [[e.step, e.value] for e in events.Scalars(tag)]
-            for tag in events.Tags()["scalars"] if tag.startswith("attention/u")}
+            for tag in events.Tags()["scalars"] if tag.startswith(prefix)}
 
 
 def attention(methods):

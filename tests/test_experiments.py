@@ -350,12 +350,14 @@ def test_length_grid_runs_the_papers_schedule_in_the_pages_order():
 @pytest.mark.slow
 def test_weight_moves_regenerates_the_initial_networks_and_the_chains_reach(tmp_path):
     """A run with no update moved no weight (the regenerated init is the run's own, to the bit); a run with updates
-    moved every Linear layer, and its reach is n x lr, through the chain the steady push's share of it."""
+    moved every Linear layer, and its reach is n x lr, through the chain the steady push's share of it; a chain run's
+    distances are its last logged ones over its critic's norm."""
     sys.path.insert(0, str(ROOT / "experiments" / "reproduction"))
     import weight_moves
     base = ["--env-id", "cheetah", "--seed", "3", "--hidden-dim", "16", "--batch-size", "16", "--learning-starts",
             "1000", "--eval-episodes", "1", "--save-model", "--no-progress"]
-    for script, name, steps in (("td3", "still", "1001"), ("td3", "moved", "1200"), ("sf_sc", "sf", "1001")):
+    for script, name, steps in (("td3", "still", "1001"), ("td3", "moved", "1200"), ("sf_sc", "sf", "1001"),
+                                ("td3_sc", "chain", "1200")):
         done = subprocess.run([sys.executable, f"algorithms/{script}.py", *base, "--total-timesteps", steps,
                                "--runs-dir", str(tmp_path / name)], cwd=ROOT, capture_output=True, text=True,
                               env=user_env(), timeout=300)
@@ -363,7 +365,19 @@ def test_weight_moves_regenerates_the_initial_networks_and_the_chains_reach(tmp_
     assert weight_moves.main([str(tmp_path), "--out", str(tmp_path / "moves.json")]) == 0
     runs = {(r["script"], r["total_timesteps"]): r for r in json.loads((tmp_path / "moves.json").read_text())}
     still, moved, sf = runs[("td3", 1001)], runs[("td3", 1200)], runs[("sf_sc", 1001)]
+    chain = runs[("td3_sc", 1200)]
     assert {row["network"] for row in sf["layers"]} == {"actor", "sf"}  # its task vector w is not a layer
+    assert still["chain"] is None and sf["chain"]["relative"] is None  # no chain; a chain with no update logged
+    (run,) = [r for r in plot.load_runs(tmp_path / "chain")]
+    qf = torch.load(run["dir"] / f"{run['args']['exp_name']}.pt", weights_only=True)["qf"]
+    norm = float(torch.cat([t.reshape(-1).double() for t in qf.values()]).norm())
+    logged = plot.scalar_series(run, "consolidation/u")
+    assert chain["chain"]["u1_norm"] == pytest.approx(norm) and chain["chain"]["step"] == 1200
+    assert chain["chain"]["relative"] == pytest.approx([logged[f"u{k}_distance"][-1][1] / norm for k in range(2, 10)])
+    assert all(0 < v for v in chain["chain"]["relative"])
+    assert (chain["chain"]["steady"], chain["chain"]["steady_decay"]) == weight_moves.steady_state(9)
+    for row in still["layers"]:  # nothing moved: the final networks are the initial ones
+        assert row["rms_final"] == row["rms_initial"] > 0
     assert {row["rms_move"] for row in sf["layers"]} == {0.0}  # the chain's u_2..u_K drawn after the networks
     assert still["n_updates"] == 0 and {row["rms_move"] for row in still["layers"]} == {0.0}
     assert moved["n_updates"] == 100 and len(moved["layers"]) == 8  # actor 3 Linear layers, critic 1 + 2 x 2
@@ -372,6 +386,20 @@ def test_weight_moves_regenerates_the_initial_networks_and_the_chains_reach(tmp_
         assert row["rms_move"] > 0 and row["unchained_reach"] == pytest.approx(100 * 1e-4)
         assert row["chained_reach"] == pytest.approx(share * 100 * 1e-4) and 0 < share < 1
         assert row["ratio"] == pytest.approx(row["rms_move"] / row["chained_reach"])
+
+
+def test_the_chains_steady_state_by_hand():
+    """K = 2, authors' chain (a = lr g / c: recall 0.05 / 2, forward 0.05 / 2, leak 0.05 / 4), u_1 held at 1 before
+    each step: u_1' = 1 + 0.025 (u - 1); u' = (u + 0.025 (u_1' - u)) (1 - 0.0125) = u at the fixed point, so
+    u = 0.975 x 0.025 x 0.9875 / (1 - 0.975625 x 0.9875), and the decay is 1 - u_1' = 0.025 (1 - u)."""
+    sys.path.insert(0, str(ROOT / "experiments" / "reproduction"))
+    import weight_moves
+    u = 0.975 * 0.025 * 0.9875 / (1 - 0.975625 * 0.9875)
+    (profile,), decay = weight_moves.steady_state(2)
+    assert profile == pytest.approx(1 - u, rel=1e-12) and decay == pytest.approx(0.025 * (1 - u), rel=1e-12)
+    profile, decay = weight_moves.steady_state(9)  # the profile the K = 9 runs reach: u_9 about u_1 / 2
+    assert profile[-1] == pytest.approx(0.4992, abs=1e-4) and decay == pytest.approx(5.143e-5, rel=1e-3)
+    assert all(a < b for a, b in zip(profile, profile[1:]))  # each slower variable further toward the leak's 0
 
 
 def test_every_claim_names_cells_of_the_reproduction_grid():

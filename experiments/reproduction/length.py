@@ -254,6 +254,23 @@ def markdown(by_cell, rows, gaps, widths, moves):
                                    if l["network"] == net) for net in ("qf", "actor")}
             lines.append(f"| {m['name']} | {m['n_updates']:,} | {m['hidden_dim']} / {m['batch_size']} | "
                          f"{part['qf']} | {part['actor']} |")
+        lines += ["", "| run | critic's Linear layers: RMS at the end (at the draw) |", "| --- | --- |"]
+        for m in moves:
+            lines.append(f"| {m['name']} | " + ", ".join(f"{l['rms_final']:.3f} ({l['rms_initial']:.3f})"
+                                                       for l in m["layers"] if l["network"] == "qf") + " |")
+        chained = [m for m in moves if (m.get("chain") or {}).get("relative")]
+        if chained:
+            lines += ["", "| SC run | env step | the chain's distances at the last log: ||u_k - u_1|| / ||u_1||, "
+                      "k = 2, 3, ... |", "| --- | ---: | --- |"]
+            steady = {}
+            for m in chained:
+                lines.append(f"| {m['name']} | {m['chain']['step']:,} | "
+                             + ", ".join(f"{v:.4f}" for v in m["chain"]["relative"]) + " |")
+                steady[len(m["chain"]["steady"]) + 1] = m["chain"]
+            for k, c in sorted(steady.items()):
+                lines.append(f"| the K = {k} chain's steady state with u_1 held (1 - u_k / u_1); it decays u_1 by "
+                             f"{c['steady_decay']:.2e} an update | - | "
+                             + ", ".join(f"{v:.4f}" for v in c["steady"]) + " |")
     lines += ["", "| cell | runs | mean evaluation return over the run | each seed's | last evaluation | "
               "minutes a run (wall) |", "| --- | ---: | --- | --- | --- | ---: |"]
     for cell, rs in by_cell.items():

@@ -11,6 +11,12 @@ of a weight pushed by Adam's largest step (the learning rate) the same way every
 (n x lr) and through the authors' K-variable chain (benchmarks/chain_response.py's simulation: u_1's share of the
 unchained move after n updates; K = the run's, 9 for a script without the chain). `ratio` = the layer's RMS move
 over the chained reach: above 1, the weights moved further than a steady push through the chain could take them.
+Beside the move, each layer's final RMS (against its initial one: a layer the chain's leak shrinks shows it), and for
+a run with the chain, the last logged distances ||u_k - u_1|| (consolidation/u{k}_distance) over ||u_1||, the
+consolidated network's norm at the end: how close the chain holds the live weights to the slow variables, and how
+far the slow variables sit toward the leak's 0. Beside them, the chain's steady state with u_1 held still (the
+fixed point of its rows u_2..u_K, from Consolidation.step_matrix): its profile 1 - u_k / u_1, and the decay it then
+applies to u_1 each update (u_1 <- (1 - decay) u_1: a decoupled weight decay, toward the leak's 0).
 """
 import argparse
 import json
@@ -23,6 +29,7 @@ ROOT = Path(__file__).resolve().parent.parent.parent
 sys.path[:0] = [str(ROOT / "experiments"), str(ROOT / "benchmarks"), str(ROOT)]
 import plot  # noqa: E402
 
+CONSOLIDATED = {"td3_sc": "qf", "sf_sc": "sf", "sf_sc_xattn": "sf"}  # the saved network the chain runs over
 NETWORK_FLAGS = ("env_id", "drift", "severity", "seed", "hidden_dim", "batch_size", "init",
                  "num_consolidation_variables", "chain", "feature_dim")  # what the initial draw can depend on
 
@@ -60,6 +67,16 @@ def steady_push_share(k, updates, _cache={}):
     return _cache[(k, updates)]
 
 
+def steady_state(k, chain="authors"):
+    """(profile [1 - u_j / u_1, j = 2..K], decay) of the K-variable chain's fixed point with u_1 held at 1: rows
+    u_2..u_K of one step without clip (every recall mask open) map to themselves, and u_1 goes to 1 - decay."""
+    import torch
+    from consolidation import Consolidation
+    m = Consolidation([torch.zeros(1)], num_variables=k, chain=chain).step_matrix()
+    u = torch.linalg.solve(m[1:, 1:] - torch.eye(k - 1, dtype=m.dtype), -m[1:, 0])
+    return [float(1 - v) for v in u], float(1 - m[0, 0] - m[0, 1:] @ u)
+
+
 def moves(run, initial):
     """[{network, layer, rms_move, ...}] for each Linear weight of the run's saved networks."""
     import torch
@@ -77,9 +94,29 @@ def moves(run, initial):
             rms = float((w - initial[network][layer]).pow(2).mean().sqrt())
             rows.append(dict(network=network, layer=layer, shape=list(w.shape), rms_move=rms,
                              rms_initial=float(initial[network][layer].pow(2).mean().sqrt()),
+                             rms_final=float(w.pow(2).mean().sqrt()),
                              unchained_reach=n * lr, chain_k=k, chained_reach=reach,
                              ratio=rms / reach if reach else None))
     return rows
+
+
+def chain_distances(run):
+    """For a run with the chain: dict(network, u1_norm, step, relative = [||u_k - u_1|| / ||u_1||, k = 2..K]) at the
+    last logged step (step and relative None before the first log); None without the chain."""
+    network = CONSOLIDATED.get(run["script"])
+    if network is None:
+        return None
+    import torch
+    final = torch.load(run["dir"] / f"{run['args']['exp_name']}.pt", weights_only=True)[network]
+    u1_norm = float(torch.cat([t.reshape(-1).double() for t in final.values()]).norm())  # u_1 is every parameter
+    series = plot.scalar_series(run, "consolidation/u")
+    k = run["args"].get("num_consolidation_variables") or 9
+    steady, decay = steady_state(k, run["args"].get("chain") or "authors")
+    out = dict(network=network, u1_norm=u1_norm, step=None, relative=None, steady=steady, steady_decay=decay)
+    if series:  # an update was logged
+        last = [series[f"u{i}_distance"][-1] for i in range(2, k + 1)]
+        out.update(step=last[0][0], relative=[v / u1_norm for _, v in last])
+    return out
 
 
 def main(argv=None):
@@ -102,7 +139,7 @@ def main(argv=None):
             out.append(dict(name=run["name"], script=run["script"], seed=run["seed"],
                             hidden_dim=run["args"]["hidden_dim"], batch_size=run["args"]["batch_size"],
                             total_timesteps=run["args"]["total_timesteps"], n_updates=run["summary"]["n_updates"],
-                            layers=rows))
+                            layers=rows, chain=chain_distances(run)))
     if args.out:
         Path(args.out).write_text(json.dumps(out, indent=1))
     for r in out:
@@ -110,8 +147,14 @@ def main(argv=None):
         for row in r["layers"]:
             ratio = "-" if row["ratio"] is None else f"{row['ratio']:.2f}"
             print(f"  {row['network']}.{row['layer']} {tuple(row['shape'])}: RMS move {row['rms_move']:.4f} "
-                  f"(initial RMS {row['rms_initial']:.4f}); reach {row['unchained_reach']:.3f} unchained, "
+                  f"(RMS initial {row['rms_initial']:.4f}, final {row['rms_final']:.4f}); reach {row['unchained_reach']:.3f} unchained, "
                   f"{row['chained_reach']:.4f} through K = {row['chain_k']}; ratio {ratio}")
+        if r["chain"] and r["chain"]["relative"]:
+            c = r["chain"]
+            print(f"  chain over {c['network']} at step {c['step']:,}: ||u_1|| {c['u1_norm']:.3f}; ||u_k - u_1|| / "
+                  f"||u_1||, k = 2..: " + ", ".join(f"{v:.4f}" for v in c["relative"]))
+            print(f"    steady state with u_1 held: " + ", ".join(f"{v:.4f}" for v in c["steady"])
+                  + f"; it decays u_1 by {c['steady_decay']:.3e} an update")
     return 0
 
 
