@@ -8,6 +8,9 @@ response of a linear chain does not depend on the network):
     authors' recall masks opening on their schedule;
   - the leak's half-life: with nothing driving u_1, updates for the chain's slowest mode to halve (every mask
     open);
+  - the steady state with u_1 held (K = 3, 5, 6, 9): the fixed point of u_2..u_K, as 1 - u_k / u_1, the decay
+    the chain then applies to u_1 each update (u_1 <- (1 - decay) u_1, toward the leak's 0), and the half-life in
+    which u_2..u_K settle there (their start, an independent draw included, fading);
 and a figure, docs/consolidation/chain_response.png: u_1..u_K at K = 9 after a step change (u_1 held at 1 from
 update 0, the rest starting at 0) and under the steady push, both chains.
 
@@ -66,6 +69,21 @@ def half_life(cons):
     return math.log(0.5) / math.log(lam)
 
 
+def steady_state(cons):
+    """(profile [1 - u_k / u_1, k = 2..K], decay) of the chain's fixed point with u_1 held at 1 before each step:
+    rows u_2..u_K of one step without clip (every mask open) map to themselves, and u_1 goes to 1 - decay."""
+    m = cons.step_matrix()
+    u = torch.linalg.solve(m[1:, 1:] - torch.eye(len(m) - 1, dtype=m.dtype), -m[1:, 0])
+    return [float(1 - v) for v in u], float(1 - m[0, 0] - m[0, 1:] @ u)
+
+
+def settle_half_life(cons):
+    """Updates for u_2..u_K to halve their distance to the steady state with u_1 held (every mask open): the slowest
+    mode of the step matrix without u_1's row and column."""
+    lam = max(abs(np.linalg.eigvals(cons.step_matrix().numpy()[1:, 1:])))
+    return math.log(0.5) / math.log(lam)
+
+
 def main():
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--out", default=os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))),
@@ -80,6 +98,13 @@ def main():
             u = simulate(c, PUSH_UPDATES, push, record=[PUSH_UPDATES])[-1]
             print(f"{name:7s} K={K}: timescales {ts}; steady push u_1 {u[0] / (PUSH * PUSH_UPDATES):.4f} of unchained; "
                   f"leak half-life {half_life(c):,.0f} updates")
+    for name in CHAINS:
+        for K in (3, 5, 6, 9):
+            profile, decay = steady_state(chain(name, K))
+            print(f"{name:7s} K={K}: steady state with u_1 held, 1 - u_k / u_1: "
+                  + ", ".join(f"{v:.4f}" for v in profile) + f"; decays u_1 by {decay:.3e} an update "
+                  f"(1 / decay = {1 / decay:,.0f} updates); settles with a half-life of "
+                  f"{settle_half_life(chain(name, K)):,.0f} updates")
     # cross-check of the matrix simulation against Consolidation.step itself (masks included), K = 9
     for name in CHAINS:
         c = chain(name, 9)

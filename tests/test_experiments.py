@@ -25,6 +25,9 @@ sys.path.insert(0, str(ROOT / "experiments" / "reproduction"))
 import claims  # noqa: E402
 import length  # noqa: E402
 
+sys.path.insert(0, str(ROOT / "benchmarks"))
+import chain_response  # noqa: E402
+
 PAPER = ROOT / "experiments" / "paper"
 
 
@@ -375,7 +378,8 @@ def test_weight_moves_regenerates_the_initial_networks_and_the_chains_reach(tmp_
     assert chain["chain"]["u1_norm"] == pytest.approx(norm) and chain["chain"]["step"] == 1200
     assert chain["chain"]["relative"] == pytest.approx([logged[f"u{k}_distance"][-1][1] / norm for k in range(2, 10)])
     assert all(0 < v for v in chain["chain"]["relative"])
-    assert (chain["chain"]["steady"], chain["chain"]["steady_decay"]) == weight_moves.steady_state(9)
+    assert (chain["chain"]["steady"], chain["chain"]["steady_decay"]) == chain_response.steady_state(
+        chain_response.chain("authors", 9))
     for row in still["layers"]:  # nothing moved: the final networks are the initial ones
         assert row["rms_final"] == row["rms_initial"] > 0
     assert {row["rms_move"] for row in sf["layers"]} == {0.0}  # the chain's u_2..u_K drawn after the networks
@@ -392,12 +396,18 @@ def test_the_chains_steady_state_by_hand():
     """K = 2, authors' chain (a = lr g / c: recall 0.05 / 2, forward 0.05 / 2, leak 0.05 / 4), u_1 held at 1 before
     each step: u_1' = 1 + 0.025 (u - 1); u' = (u + 0.025 (u_1' - u)) (1 - 0.0125) = u at the fixed point, so
     u = 0.975 x 0.025 x 0.9875 / (1 - 0.975625 x 0.9875), and the decay is 1 - u_1' = 0.025 (1 - u)."""
-    sys.path.insert(0, str(ROOT / "experiments" / "reproduction"))
-    import weight_moves
     u = 0.975 * 0.025 * 0.9875 / (1 - 0.975625 * 0.9875)
-    (profile,), decay = weight_moves.steady_state(2)
+    (profile,), decay = chain_response.steady_state(chain_response.chain("authors", 2))
     assert profile == pytest.approx(1 - u, rel=1e-12) and decay == pytest.approx(0.025 * (1 - u), rel=1e-12)
-    profile, decay = weight_moves.steady_state(9)  # the profile the K = 9 runs reach: u_9 about u_1 / 2
+    cons = chain_response.chain("authors", 3)  # the chain driven so for long enough gets there
+    held = chain_response.simulate(cons, 20_000, chain_response.hold, record=[20_000])[-1]
+    profile, decay = chain_response.steady_state(cons)
+    assert 1 - held[1:] == pytest.approx(profile, rel=1e-9) and 1 - held[0] == pytest.approx(decay, rel=1e-9)
+    half = chain_response.settle_half_life(cons)  # and the distance to it halves in that many updates
+    gap = [np.abs(1 - u[1:] - profile).max()
+           for u in chain_response.simulate(cons, 2_000, chain_response.hold, record=[1_000, 2_000])]
+    assert gap[1] / gap[0] == pytest.approx(0.5 ** (1_000 / half), rel=1e-3)
+    profile, decay = chain_response.steady_state(chain_response.chain("authors", 9))  # what the K = 9 runs reach
     assert profile[-1] == pytest.approx(0.4992, abs=1e-4) and decay == pytest.approx(5.143e-5, rel=1e-3)
     assert all(a < b for a, b in zip(profile, profile[1:]))  # each slower variable further toward the leak's 0
 

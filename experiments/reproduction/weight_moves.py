@@ -15,7 +15,7 @@ Beside the move, each layer's final RMS (against its initial one: a layer the ch
 a run with the chain, the last logged distances ||u_k - u_1|| (consolidation/u{k}_distance) over ||u_1||, the
 consolidated network's norm at the end: how close the chain holds the live weights to the slow variables, and how
 far the slow variables sit toward the leak's 0. Beside them, the chain's steady state with u_1 held still (the
-fixed point of its rows u_2..u_K, from Consolidation.step_matrix): its profile 1 - u_k / u_1, and the decay it then
+fixed point of its rows u_2..u_K, benchmarks/chain_response.py): its profile 1 - u_k / u_1, and the decay it then
 applies to u_1 each update (u_1 <- (1 - decay) u_1: a decoupled weight decay, toward the leak's 0).
 """
 import argparse
@@ -67,16 +67,6 @@ def steady_push_share(k, updates, _cache={}):
     return _cache[(k, updates)]
 
 
-def steady_state(k, chain="authors"):
-    """(profile [1 - u_j / u_1, j = 2..K], decay) of the K-variable chain's fixed point with u_1 held at 1: rows
-    u_2..u_K of one step without clip (every recall mask open) map to themselves, and u_1 goes to 1 - decay."""
-    import torch
-    from consolidation import Consolidation
-    m = Consolidation([torch.zeros(1)], num_variables=k, chain=chain).step_matrix()
-    u = torch.linalg.solve(m[1:, 1:] - torch.eye(k - 1, dtype=m.dtype), -m[1:, 0])
-    return [float(1 - v) for v in u], float(1 - m[0, 0] - m[0, 1:] @ u)
-
-
 def moves(run, initial):
     """[{network, layer, rms_move, ...}] for each Linear weight of the run's saved networks."""
     import torch
@@ -111,7 +101,8 @@ def chain_distances(run):
     u1_norm = float(torch.cat([t.reshape(-1).double() for t in final.values()]).norm())  # u_1 is every parameter
     series = plot.scalar_series(run, "consolidation/u")
     k = run["args"].get("num_consolidation_variables") or 9
-    steady, decay = steady_state(k, run["args"].get("chain") or "authors")
+    import chain_response
+    steady, decay = chain_response.steady_state(chain_response.chain(run["args"].get("chain") or "authors", k))
     out = dict(network=network, u1_norm=u1_norm, step=None, relative=None, steady=steady, steady_decay=decay)
     if series:  # an update was logged
         last = [series[f"u{i}_distance"][-1] for i in range(2, k + 1)]
