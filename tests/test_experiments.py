@@ -610,6 +610,26 @@ def test_length_tables_by_hand(tmp_path):
     assert length.main([str(tmp_path / "nothing")]) == 2
 
 
+def test_length_tables_the_diagnostic_by_hand():
+    """The moves file's rows: each run's critic layers (move, ratio; final and drawn RMS), each chain run's last
+    distances, and one steady-state row per chain kind and K, whatever the number of runs sharing it."""
+    def layer(network, move, final):
+        return dict(network=network, layer="trunk.0.weight", rms_move=move, ratio=move / 2, rms_final=final,
+                    rms_initial=0.125)
+    steady = dict(kind="authors", steady=[0.25, 0.5], steady_decay=1.5e-3)
+    moves = [dict(name="td3_run", n_updates=1000, hidden_dim=64, batch_size=64, chain=None,
+                  layers=[layer("qf", 0.4, 0.41), layer("actor", 0.3, 0.31)])]
+    moves += [dict(name=f"sc_{seed}", n_updates=1000, hidden_dim=64, batch_size=64,
+                   chain=dict(steady, step=2000, relative=[0.2 + seed / 100, 0.5]), layers=[layer("qf", 0.12, 0.02)])
+              for seed in (2, 3)]
+    table = length.markdown({}, [], {}, [], moves)
+    assert "| td3_run | 1,000 | 64 / 64 | 0.400 (0.20) | 0.300 (0.15) |" in table
+    assert "| td3_run | 0.410 (0.125) |" in table and "| sc_2 | 0.020 (0.125) |" in table  # the critic's only
+    assert "| sc_2 | 2,000 | 0.2200, 0.5000 |" in table and "| sc_3 | 2,000 | 0.2300, 0.5000 |" in table
+    (row,) = [line for line in table.splitlines() if "steady state" in line]
+    assert "authors K = 3" in row and "1.50e-03" in row and row.endswith("| - | 0.2500, 0.5000 |")
+
+
 def test_claims_read_runs_saved_before_the_chain_flag_as_the_paper_chain():
     run = claim_run("sf_sc", "severe", 2, [1.0])
     del run["args"]["chain"]

@@ -266,10 +266,10 @@ def markdown(by_cell, rows, gaps, widths, moves):
             for m in chained:
                 lines.append(f"| {m['name']} | {m['chain']['step']:,} | "
                              + ", ".join(f"{v:.4f}" for v in m["chain"]["relative"]) + " |")
-                steady[len(m["chain"]["steady"]) + 1] = m["chain"]
-            for k, c in sorted(steady.items()):
-                lines.append(f"| the K = {k} chain's steady state with u_1 held (1 - u_k / u_1); it decays u_1 by "
-                             f"{c['steady_decay']:.2e} an update | - | "
+                steady[(len(m["chain"]["steady"]) + 1, m["chain"].get("kind", "authors"))] = m["chain"]
+            for (k, kind), c in sorted(steady.items()):
+                lines.append(f"| the {kind} K = {k} chain's steady state with u_1 held (1 - u_k / u_1); it decays "
+                             f"u_1 by {c['steady_decay']:.2e} an update | - | "
                              + ", ".join(f"{v:.4f}" for v in c["steady"]) + " |")
     lines += ["", "| cell | runs | mean evaluation return over the run | each seed's | last evaluation | "
               "minutes a run (wall) |", "| --- | ---: | --- | --- | --- | ---: |"]

@@ -91,8 +91,9 @@ def moves(run, initial):
 
 
 def chain_distances(run):
-    """For a run with the chain: dict(network, u1_norm, step, relative = [||u_k - u_1|| / ||u_1||, k = 2..K]) at the
-    last logged step (step and relative None before the first log); None without the chain."""
+    """For a run with the chain: dict(network, kind, u1_norm, step, relative = [||u_k - u_1|| / ||u_1||, k = 2..K])
+    at the last logged step (step and relative None before the first log), and the chain's steady state (steady,
+    steady_decay); None without the chain."""
     network = CONSOLIDATED.get(run["script"])
     if network is None:
         return None
@@ -102,8 +103,10 @@ def chain_distances(run):
     series = plot.scalar_series(run, "consolidation/u")
     k = run["args"].get("num_consolidation_variables") or 9
     import chain_response
-    steady, decay = chain_response.steady_state(chain_response.chain(run["args"].get("chain") or "authors", k))
-    out = dict(network=network, u1_norm=u1_norm, step=None, relative=None, steady=steady, steady_decay=decay)
+    kind = run["args"].get("chain") or "authors"
+    steady, decay = chain_response.steady_state(chain_response.chain(kind, k))
+    out = dict(network=network, kind=kind, u1_norm=u1_norm, step=None, relative=None, steady=steady,
+               steady_decay=decay)
     if series:  # an update was logged
         last = [series[f"u{i}_distance"][-1] for i in range(2, k + 1)]
         out.update(step=last[0][0], relative=[v / u1_norm for _, v in last])
@@ -138,8 +141,9 @@ def main(argv=None):
         for row in r["layers"]:
             ratio = "-" if row["ratio"] is None else f"{row['ratio']:.2f}"
             print(f"  {row['network']}.{row['layer']} {tuple(row['shape'])}: RMS move {row['rms_move']:.4f} "
-                  f"(RMS initial {row['rms_initial']:.4f}, final {row['rms_final']:.4f}); reach {row['unchained_reach']:.3f} unchained, "
-                  f"{row['chained_reach']:.4f} through K = {row['chain_k']}; ratio {ratio}")
+                  f"(RMS initial {row['rms_initial']:.4f}, final {row['rms_final']:.4f}); reach "
+                  f"{row['unchained_reach']:.3f} unchained, {row['chained_reach']:.4f} through K = {row['chain_k']}; "
+                  f"ratio {ratio}")
         if r["chain"] and r["chain"]["relative"]:
             c = r["chain"]
             print(f"  chain over {c['network']} at step {c['step']:,}: ||u_1|| {c['u1_norm']:.3f}; ||u_k - u_1|| / "
