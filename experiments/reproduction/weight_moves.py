@@ -67,10 +67,14 @@ def steady_push_share(k, updates, _cache={}):
     return _cache[(k, updates)]
 
 
-def moves(run, initial):
-    """[{network, layer, rms_move, ...}] for each Linear weight of the run's saved networks."""
+def saved_networks(run):
+    """The run's saved networks ({name: state_dict}, and the SF scripts' task vector w)."""
     import torch
-    final = torch.load(run["dir"] / f"{run['args']['exp_name']}.pt", weights_only=True)
+    return torch.load(run["dir"] / f"{run['args']['exp_name']}.pt", weights_only=True)
+
+
+def moves(run, initial, final):
+    """[{network, layer, rms_move, ...}] for each Linear weight of the run's saved networks."""
     n, lr = run["summary"]["n_updates"], run["args"]["learning_rate"]
     k = run["args"].get("num_consolidation_variables") or 9
     reach = (steady_push_share(k, n) if n else 0.0) * n * lr
@@ -90,7 +94,7 @@ def moves(run, initial):
     return rows
 
 
-def chain_distances(run):
+def chain_distances(run, saved):
     """For a run with the chain: dict(network, kind, u1_norm, step, relative = [||u_k - u_1|| / ||u_1||, k = 2..K])
     at the last logged step (step and relative None before the first log), and the chain's steady state (steady,
     steady_decay); None without the chain."""
@@ -98,7 +102,7 @@ def chain_distances(run):
     if network is None:
         return None
     import torch
-    final = torch.load(run["dir"] / f"{run['args']['exp_name']}.pt", weights_only=True)[network]
+    final = saved[network]
     u1_norm = float(torch.cat([t.reshape(-1).double() for t in final.values()]).norm())  # u_1 is every parameter
     series = plot.scalar_series(run, "consolidation/u")
     k = run["args"].get("num_consolidation_variables") or 9
@@ -129,11 +133,12 @@ def main(argv=None):
     out = []
     with tempfile.TemporaryDirectory() as workdir:
         for run in sorted(runs, key=lambda r: r["name"]):
-            rows = moves(run, initial_networks(run, workdir))
+            saved = saved_networks(run)
+            rows = moves(run, initial_networks(run, workdir), saved)
             out.append(dict(name=run["name"], script=run["script"], seed=run["seed"],
                             hidden_dim=run["args"]["hidden_dim"], batch_size=run["args"]["batch_size"],
                             total_timesteps=run["args"]["total_timesteps"], n_updates=run["summary"]["n_updates"],
-                            layers=rows, chain=chain_distances(run)))
+                            layers=rows, chain=chain_distances(run, saved)))
     if args.out:
         Path(args.out).write_text(json.dumps(out, indent=1))
     for r in out:
