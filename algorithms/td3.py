@@ -347,29 +347,41 @@ def update_actor(data, actor, qf, stddev, stddev_clip, actor_optimizer):
 class Functional:
     """--compile: `module` called on its parameters as plain tensors, and Adam's step as foreach ops on `optimizer`'s
     own state, so that a whole update (forward, backward by torch.func, Adam) traces as one graph
-    (docs/benchmarks.md#one-compiled-graph-an-update). Both are aliases, updated in place: checkpoints and the rest
-    of the loop see the module and its optimizer as ever. torch.optim.Adam's arithmetic, in another order than its
-    fused kernel: the same numbers to rounding."""
+    (docs/benchmarks.md#one-compiled-graph-an-update). The tensors are the module's parameters and the optimizer's
+    state, updated in place: checkpoints and the rest of the loop see the module and its optimizer as ever.
+    torch.optim.Adam's arithmetic (no weight decay), in another order than its fused kernel: the same numbers to
+    rounding."""
 
     def __init__(self, module, optimizer=None):
         self.module, self.optimizer = module, optimizer
-        self.params = {n: p.detach() for n, p in module.named_parameters()}  # the same storage as the module's
-        self.trained = [n for n, p in module.named_parameters() if p.requires_grad]
-        for p in optimizer.param_groups[0]["params"] if optimizer else ():  # as Adam makes its state at a first step
-            optimizer.state.setdefault(p, dict(step=torch.tensor(0.0), exp_avg=torch.zeros_like(p),
-                                               exp_avg_sq=torch.zeros_like(p)))
+
+    def params(self):
+        return {n: p.detach() for n, p in self.module.named_parameters()}  # the same storage: in place is theirs
+
+    def trained(self):
+        """{name: (parameter, its plain tensor)} of the parameters that train (requires_grad)."""
+        return {n: (p, p.detach()) for n, p in self.module.named_parameters() if p.requires_grad}
 
     def __call__(self, *inputs):
-        return functional_call(self.module, self.params, inputs)
+        return functional_call(self.module, self.params(), inputs)
 
-    def step(self, loss_fn):
-        """One Adam step on loss_fn(module) -> (loss, logged), the module called on the traced parameters; logged."""
+    def grad(self, loss_fn):
+        """(gradient, logged) of loss_fn(module) -> (loss, logged) in the trained parameters, the module called on
+        the traced parameters."""
+        params, trained = self.params(), {n: x for n, (_, x) in self.trained().items()}
         grads, (_, logged) = grad_and_value(
-            lambda trained: loss_fn(lambda *x: functional_call(self.module, {**self.params, **trained}, x)),
-            has_aux=True)({n: self.params[n] for n in self.trained})
-        group, named = self.optimizer.param_groups[0], dict(self.module.named_parameters())
-        states = [self.optimizer.state[named[n]] for n in self.trained]  # after a --resume: the loaded state
-        (beta1, beta2), params, grads = group["betas"], [self.params[n] for n in self.trained], list(grads.values())
+            lambda t: loss_fn(lambda *x: functional_call(self.module, {**params, **t}, x)), has_aux=True)(trained)
+        return list(grads.values()), logged
+
+    def adam(self, grads):
+        """One Adam step of the trained parameters along `grads` (the order of `grad`'s)."""
+        trained, state = self.trained().values(), self.optimizer.state
+        for p, x in trained:  # Adam's state as its first step makes it
+            if p not in state:
+                state[p] = dict(step=torch.tensor(0.0), exp_avg=torch.zeros_like(x), exp_avg_sq=torch.zeros_like(x))
+        states, params = [state[p] for p, _ in trained], [x for _, x in trained]
+        group = self.optimizer.param_groups[0]
+        beta1, beta2 = group["betas"]
         m, v, steps = ([s[k] for s in states] for k in ("exp_avg", "exp_avg_sq", "step"))
         torch._foreach_add_(steps, 1)
         torch._foreach_lerp_(m, grads, 1 - beta1)
@@ -381,7 +393,6 @@ class Functional:
         update = torch._foreach_div(m, denom)
         torch._foreach_mul_(update, group["lr"] / (1 - beta1**step))
         torch._foreach_sub_(params, update)
-        return logged
 
 
 def one_graph_updates(actor, qf, qf_target, q_optimizer, actor_optimizer, args):
@@ -391,11 +402,14 @@ def one_graph_updates(actor, qf, qf_target, q_optimizer, actor_optimizer, args):
 
     def critic_step(data):
         next_q_value = td_target(data, fa, ft, args.stddev, args.stddev_clip)
-        return fq.step(lambda qf: critic_loss(data, next_q_value, qf))
+        grads, logged = fq.grad(lambda qf: critic_loss(data, next_q_value, qf))
+        fq.adam(grads)
+        return logged
 
     def actor_step(data):
-        actor_loss = fa.step(lambda actor: actor_loss_of(data, actor, fq, args.stddev, args.stddev_clip))
-        torch._foreach_lerp_(list(ft.params.values()), list(fq.params.values()), args.tau)  # soft_update
+        grads, actor_loss = fa.grad(lambda actor: actor_loss_of(data, actor, fq, args.stddev, args.stddev_clip))
+        fa.adam(grads)
+        torch._foreach_lerp_(list(ft.params().values()), list(fq.params().values()), args.tau)  # soft_update
         return actor_loss
 
     return critic_step, actor_step

@@ -37,6 +37,7 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 import torch.optim as optim
+from torch.func import functional_call, grad_and_value
 from torch.utils.tensorboard import SummaryWriter
 
 sys.path.append(str(Path(__file__).resolve().parent.parent))
@@ -65,9 +66,9 @@ class Args:
     cuda: bool = True
     """if toggled, cuda will be enabled when available"""
     compile: bool = False
-    """if toggled, torch.compile the update functions (opt-in fast path; its compile time is left out of SPS)"""
+    """if toggled, each update as one compiled graph (opt-in fast path at small widths; compile time left out of SPS)"""
     cudagraphs: bool = False
-    """if toggled, also replay the compiled updates as CUDA graphs (mode "reduce-overhead"; CUDA only)"""
+    """if toggled, torch.compile the update functions and replay them as CUDA graphs ("reduce-overhead"; CUDA only)"""
     threads: int = 1
     """torch's CPU threads (0: torch's default, one a core: faster for a lone wide net; docs/benchmarks.md#threads)"""
     track: bool = False
@@ -340,30 +341,110 @@ def td_target(data, actor, qf_target, stddev, stddev_clip):
         return data["returns"] + data["discounts"] * min_qf_next_target
 
 
-def update_critics(data, next_q_value, qf, q_optimizer, consolidation):
-    """One Adam step on mse(Q_1, y) + mse(Q_2, y) (paper Eq. 6 with Q in place of psi^T w; the authors' loss has no
-    factor 0.5)."""
+def critic_loss(data, next_q_value, qf):
+    """mse(Q_1, y) + mse(Q_2, y) (paper Eq. 6 with Q in place of psi^T w; the authors' loss has no factor 0.5), and
+    what the loop logs: (Q_1, mse_1, mse_2)."""
     qf1_a_values, qf2_a_values = qf(data["obs"], data["actions"])
     qf1_loss = F.mse_loss(qf1_a_values, next_q_value)
     qf2_loss = F.mse_loss(qf2_a_values, next_q_value)
-    qf_loss = qf1_loss + qf2_loss
+    return qf1_loss + qf2_loss, (qf1_a_values.detach(), qf1_loss.detach(), qf2_loss.detach())
 
+
+def update_critics(data, next_q_value, qf, q_optimizer, consolidation):
+    """One Adam step on critic_loss."""
+    qf_loss, logged = critic_loss(data, next_q_value, qf)
     q_optimizer.zero_grad()
     qf_loss.backward()
     q_optimizer.step()
     consolidation.step()  # Euler step, Eqs. 12-14, on [u_1^(t+1/2); u_2 .. u_K]: after the gradient step
-    return qf1_a_values.detach(), qf1_loss.detach(), qf2_loss.detach()
+    return logged
+
+
+def actor_loss_of(data, actor, qf, stddev, stddev_clip):
+    """-min_i Q_i(s, a), a a clipped sample of the policy at s (straight-through: the gradient reaches the mean)."""
+    actions = TruncatedNormal(actor(data["obs"]), stddev).sample(clip=stddev_clip)
+    actor_loss = -torch.min(*qf(data["obs"], actions)).mean()
+    return actor_loss, actor_loss.detach()
 
 
 def update_actor(data, actor, qf, stddev, stddev_clip, actor_optimizer):
-    """One Adam step of the actor on -min_i Q_i(s, a), a a clipped sample of the policy at s (straight-through: the
-    gradient reaches the mean); the critic's gradients are cleared before its next step."""
-    actions = TruncatedNormal(actor(data["obs"]), stddev).sample(clip=stddev_clip)
-    actor_loss = -torch.min(*qf(data["obs"], actions)).mean()
+    """One Adam step of the actor on actor_loss_of; the critic's gradients are cleared before its next step."""
+    actor_loss, logged = actor_loss_of(data, actor, qf, stddev, stddev_clip)
     actor_optimizer.zero_grad()
     actor_loss.backward(inputs=[p for p in actor.parameters() if p.requires_grad])  # none for the critic's weights
     actor_optimizer.step()
-    return actor_loss.detach()
+    return logged
+
+
+class Functional:
+    """--compile: `module` called on its parameters as plain tensors, and Adam's step as foreach ops on `optimizer`'s
+    own state, so that a whole update (forward, backward by torch.func, Adam) traces as one graph
+    (docs/benchmarks.md#one-compiled-graph-an-update). The tensors are the module's parameters and the optimizer's
+    state, updated in place: checkpoints and the rest of the loop see the module and its optimizer as ever.
+    torch.optim.Adam's arithmetic (no weight decay), in another order than its fused kernel: the same numbers to
+    rounding."""
+
+    def __init__(self, module, optimizer=None):
+        self.module, self.optimizer = module, optimizer
+
+    def params(self):
+        return {n: p.detach() for n, p in self.module.named_parameters()}  # the same storage: in place is theirs
+
+    def trained(self):
+        """{name: (parameter, its plain tensor)} of the parameters that train (requires_grad)."""
+        return {n: (p, p.detach()) for n, p in self.module.named_parameters() if p.requires_grad}
+
+    def __call__(self, *inputs):
+        return functional_call(self.module, self.params(), inputs)
+
+    def grad(self, loss_fn):
+        """(gradient, logged) of loss_fn(module) -> (loss, logged) in the trained parameters, the module called on
+        the traced parameters."""
+        params, trained = self.params(), {n: x for n, (_, x) in self.trained().items()}
+        grads, (_, logged) = grad_and_value(
+            lambda t: loss_fn(lambda *x: functional_call(self.module, {**params, **t}, x)), has_aux=True)(trained)
+        return list(grads.values()), logged
+
+    def adam(self, grads):
+        """One Adam step of the trained parameters along `grads` (the order of `grad`'s)."""
+        trained, state = self.trained().values(), self.optimizer.state
+        for p, x in trained:  # Adam's state as its first step makes it
+            if p not in state:
+                state[p] = dict(step=torch.tensor(0.0), exp_avg=torch.zeros_like(x), exp_avg_sq=torch.zeros_like(x))
+        states, params = [state[p] for p, _ in trained], [x for _, x in trained]
+        group = self.optimizer.param_groups[0]
+        beta1, beta2 = group["betas"]
+        m, v, steps = ([s[k] for s in states] for k in ("exp_avg", "exp_avg_sq", "step"))
+        torch._foreach_add_(steps, 1)
+        torch._foreach_lerp_(m, grads, 1 - beta1)
+        torch._foreach_mul_(v, beta2)
+        torch._foreach_addcmul_(v, grads, grads, 1 - beta2)
+        step = steps[0].double()  # the bias corrections in double, as Adam's Python floats
+        denom = torch._foreach_div(torch._foreach_sqrt(v), torch.sqrt(1 - beta2**step))
+        torch._foreach_add_(denom, group["eps"])
+        update = torch._foreach_div(m, denom)
+        torch._foreach_mul_(update, group["lr"] / (1 - beta1**step))
+        torch._foreach_sub_(params, update)
+
+
+def one_graph_updates(actor, qf, qf_target, q_optimizer, actor_optimizer, args):
+    """--compile: the loop's update (td_target, update_critics; update_actor, soft_update) as two functions of the
+    batch written for torch.func, the same losses; each compiles to one graph."""
+    fa, fq, ft = Functional(actor, actor_optimizer), Functional(qf, q_optimizer), Functional(qf_target)
+
+    def critic_step(data):
+        next_q_value = td_target(data, fa, ft, args.stddev, args.stddev_clip)
+        grads, logged = fq.grad(lambda qf: critic_loss(data, next_q_value, qf))
+        fq.adam(grads)
+        return logged
+
+    def actor_step(data):
+        grads, actor_loss = fa.grad(lambda actor: actor_loss_of(data, actor, fq, args.stddev, args.stddev_clip))
+        fa.adam(grads)
+        torch._foreach_lerp_(list(ft.params().values()), list(fq.params().values()), args.tau)  # soft_update
+        return actor_loss
+
+    return critic_step, actor_step
 
 
 class Compiled:
@@ -371,9 +452,9 @@ class Compiled:
     script otherwise unchanged. torch.compile compiles at the first calls (the optimizer's step again once its
     state exists), so the wall time of each function's first `warmup` calls is kept in `seconds`, left out of SPS."""
 
-    def __init__(self, fn, cudagraphs=False, warmup=3):
+    def __init__(self, fn, cudagraphs=False, warmup=3, fullgraph=False):
         torch._inductor.config.fallback_random = True  # the plain path's random numbers, not inductor's own
-        self.fn = torch.compile(fn, mode="reduce-overhead" if cudagraphs else None)
+        self.fn = torch.compile(fn, mode="reduce-overhead" if cudagraphs else None, fullgraph=fullgraph)
         self.warmup, self.seconds = warmup, 0.0
 
     def __call__(self, *args):
@@ -527,9 +608,13 @@ if __name__ == "__main__":
         rb = ReplayBuffer(args.buffer_size, obs_dim, act_dim, args.n_step, args.gamma, args.seed)
         stateful = dict(actor=actor, qf=qf, qf_target=qf_target, q_optimizer=q_optimizer,
                         actor_optimizer=actor_optimizer, rb=rb)
-        if args.compile or args.cudagraphs:  # the same update functions, compiled (the plain ones are the reference)
+        if args.cudagraphs:  # the same update functions, compiled (the plain ones are the reference)
             td_target, update_critics, update_actor = compiled = [
                 Compiled(fn, args.cudagraphs) for fn in (td_target, update_critics, update_actor)]
+        one_graph = args.compile and not args.cudagraphs
+        if one_graph:  # one graph each: the critic's update with its target; the actor's with the soft update
+            critic_step, actor_step = compiled = [Compiled(fn, fullgraph=True) for fn in one_graph_updates(
+                actor, qf, qf_target, q_optimizer, actor_optimizer, args)]
         stateful["consolidation"] = consolidation  # the whole chain, u_2..u_K included
 
         def policy(obs):
@@ -607,12 +692,17 @@ if __name__ == "__main__":
             if global_step > args.learning_starts and global_step % args.train_frequency == 0:
                 data = {k: torch.as_tensor(v, device=device) for k, v in rb.sample(args.batch_size).items()}
                 n_updates += 1
-                next_q_value = td_target(data, actor, qf_target, args.stddev, args.stddev_clip)
-                qf1_a_values, qf1_loss, qf2_loss = update_critics(data, next_q_value, qf, q_optimizer,
-                                                                  consolidation)
+                if one_graph:  # the same update as the four lines below, each half one compiled graph
+                    qf1_a_values, qf1_loss, qf2_loss = critic_step(data)
+                    consolidation.step()  # Eqs. 12-14, after the gradient step (--compile: its own compiled pass)
+                    actor_loss = actor_step(data)  # no delay
+                else:
+                    next_q_value = td_target(data, actor, qf_target, args.stddev, args.stddev_clip)
+                    qf1_a_values, qf1_loss, qf2_loss = update_critics(data, next_q_value, qf, q_optimizer,
+                                                                      consolidation)
 
-                actor_loss = update_actor(data, actor, qf, args.stddev, args.stddev_clip, actor_optimizer)  # no delay
-                soft_update(qf, qf_target, args.tau)
+                    actor_loss = update_actor(data, actor, qf, args.stddev, args.stddev_clip, actor_optimizer)
+                    soft_update(qf, qf_target, args.tau)
 
                 if n_updates % 100 == 0:
                     logged = {"losses/qf1_values": qf1_a_values.mean(), "losses/qf1_loss": qf1_loss,
