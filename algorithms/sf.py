@@ -32,6 +32,7 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 import torch.optim as optim
+from torch.func import functional_call, grad_and_value
 from torch.utils.tensorboard import SummaryWriter
 
 sys.path.append(str(Path(__file__).resolve().parent.parent))
@@ -59,9 +60,9 @@ class Args:
     cuda: bool = True
     """if toggled, cuda will be enabled when available"""
     compile: bool = False
-    """if toggled, torch.compile the update functions (opt-in fast path; its compile time is left out of SPS)"""
+    """if toggled, each update as one compiled graph (opt-in fast path at small widths; compile time left out of SPS)"""
     cudagraphs: bool = False
-    """if toggled, also replay the compiled updates as CUDA graphs (mode "reduce-overhead"; CUDA only)"""
+    """if toggled, torch.compile the update functions and replay them as CUDA graphs ("reduce-overhead"; CUDA only)"""
     threads: int = 1
     """torch's CPU threads (0: torch's default, one a core: faster for a lone wide net; docs/benchmarks.md#threads)"""
     track: bool = False
@@ -339,43 +340,149 @@ def td_target(data, actor, sf, target_heads, w, stddev, stddev_clip):
         return data["returns"] + data["discounts"] * min_qf_next_target
 
 
-def update_sf(data, next_q_value, sf, w, q_optimizer):
-    """L_psi (paper Eq. 6), 0.5 (y - psi_i(s, a, w)^T w)^2 for both heads: one Adam step on the feature-task net
-    and the SF heads; w is a constant here (input and readout)."""
+def sf_loss(data, next_q_value, sf, w):
+    """L_psi (paper Eq. 6), 0.5 (y - psi_i(s, a, w)^T w)^2 for both heads, w a constant here (input and readout); and
+    what the loop logs: (Q_1, L_1, L_2)."""
     qf1_a_values, qf2_a_values = sf(data["obs"], data["actions"], w.detach())
     qf1_loss = 0.5 * F.mse_loss(qf1_a_values, next_q_value)
     qf2_loss = 0.5 * F.mse_loss(qf2_a_values, next_q_value)
-    qf_loss = qf1_loss + qf2_loss
+    return qf1_loss + qf2_loss, (qf1_a_values.detach(), qf1_loss.detach(), qf2_loss.detach())
 
+
+def update_sf(data, next_q_value, sf, w, q_optimizer):
+    """One Adam step on sf_loss: the feature-task net and the SF heads."""
+    qf_loss, logged = sf_loss(data, next_q_value, sf, w)
     q_optimizer.zero_grad()
     qf_loss.backward()
     q_optimizer.step()
-    return qf1_a_values.detach(), qf1_loss.detach(), qf2_loss.detach()
+    return logged
 
 
-def update_w(data, sf, actor, w, w_optimizer):
+def reward_loss_of(data, sf, actor, w):
     """L_w (paper Eq. 5), 0.5 (r_{t+1} - phi_bar(s_{t+1}, pi(s_{t+1}))^T w)^2 with phi_bar = h / |h| under a
-    stop-gradient: one Adam step on w only (s_{t+1} is the sampled step's next state, whose reward is r_{t+1})."""
+    stop-gradient (s_{t+1} is the sampled step's next state, whose reward is r_{t+1})."""
     with torch.no_grad():
         next_obs_1 = data["next_obs_1"]
         h = sf.features(next_obs_1, F.normalize(w, dim=0), actor(actor_input(next_obs_1, w)))
         phi = F.normalize(h, dim=1)
     reward_loss = 0.5 * ((data["rewards"] - phi @ w) ** 2).mean()
+    return reward_loss, reward_loss.detach()
+
+
+def update_w(data, sf, actor, w, w_optimizer):
+    """One Adam step on reward_loss_of, of w only."""
+    reward_loss, logged = reward_loss_of(data, sf, actor, w)
     w_optimizer.zero_grad()
     reward_loss.backward()
     w_optimizer.step()
-    return reward_loss.detach()
+    return logged
+
+
+def actor_loss_of(data, actor, sf, w, stddev, stddev_clip):
+    """-min_i Q_i(s, a, w), a a clipped sample of the policy at [s, w/|w|] (straight-through: the gradient reaches
+    the mean)."""
+    actions = TruncatedNormal(actor(actor_input(data["obs"], w)), stddev).sample(clip=stddev_clip)
+    actor_loss = -torch.min(*sf(data["obs"], actions, w.detach())).mean()
+    return actor_loss, actor_loss.detach()
 
 
 def update_actor(data, actor, sf, w, stddev, stddev_clip, actor_optimizer):
-    """One Adam step of the actor on -min_i Q_i(s, a, w), a a clipped sample of the policy at [s, w/|w|]
-    (straight-through: the gradient reaches the mean); the SF side's gradients are cleared before its step."""
-    actions = TruncatedNormal(actor(actor_input(data["obs"], w)), stddev).sample(clip=stddev_clip)
-    actor_loss = -torch.min(*sf(data["obs"], actions, w.detach())).mean()
+    """One Adam step of the actor on actor_loss_of; the SF side's gradients are cleared before its step."""
+    actor_loss, logged = actor_loss_of(data, actor, sf, w, stddev, stddev_clip)
     actor_optimizer.zero_grad()
     actor_loss.backward(inputs=[p for p in actor.parameters() if p.requires_grad])  # none for the critic's weights
     actor_optimizer.step()
-    return actor_loss.detach()
+    return logged
+
+
+class Functional:
+    """--compile: `module` called on its parameters as plain tensors, and Adam's step as foreach ops on `optimizer`'s
+    own state, so that a whole update (forward, backward by torch.func, Adam) traces as one graph
+    (docs/benchmarks.md#one-compiled-graph-an-update). The tensors are the module's parameters and the optimizer's
+    state, updated in place: checkpoints and the rest of the loop see the module and its optimizer as ever.
+    torch.optim.Adam's arithmetic (no weight decay), in another order than its fused kernel: the same numbers to
+    rounding."""
+
+    def __init__(self, module, optimizer=None):
+        self.module, self.optimizer = module, optimizer
+
+    def params(self):
+        return {n: p.detach() for n, p in self.module.named_parameters()}  # the same storage: in place is theirs
+
+    def trained(self):
+        """{name: (parameter, its plain tensor)} of the parameters that train (requires_grad)."""
+        return {n: (p, p.detach()) for n, p in self.module.named_parameters() if p.requires_grad}
+
+    def __call__(self, *inputs):
+        return functional_call(self.module, self.params(), inputs)
+
+    def grad(self, loss_fn):
+        """(gradient, logged) of loss_fn(module) -> (loss, logged) in the trained parameters, the module called on
+        the traced parameters."""
+        params, trained = self.params(), {n: x for n, (_, x) in self.trained().items()}
+        grads, (_, logged) = grad_and_value(
+            lambda t: loss_fn(lambda *x: functional_call(self.module, {**params, **t}, x)), has_aux=True)(trained)
+        return list(grads.values()), logged
+
+    def adam(self, grads):
+        """One Adam step of the trained parameters along `grads` (the order of `grad`'s)."""
+        trained, state = self.trained().values(), self.optimizer.state
+        for p, x in trained:  # Adam's state as its first step makes it
+            if p not in state:
+                state[p] = dict(step=torch.tensor(0.0), exp_avg=torch.zeros_like(x), exp_avg_sq=torch.zeros_like(x))
+        states, params = [state[p] for p, _ in trained], [x for _, x in trained]
+        group = self.optimizer.param_groups[0]
+        beta1, beta2 = group["betas"]
+        m, v, steps = ([s[k] for s in states] for k in ("exp_avg", "exp_avg_sq", "step"))
+        torch._foreach_add_(steps, 1)
+        torch._foreach_lerp_(m, grads, 1 - beta1)
+        torch._foreach_mul_(v, beta2)
+        torch._foreach_addcmul_(v, grads, grads, 1 - beta2)
+        step = steps[0].double()  # the bias corrections in double, as Adam's Python floats
+        denom = torch._foreach_div(torch._foreach_sqrt(v), torch.sqrt(1 - beta2**step))
+        torch._foreach_add_(denom, group["eps"])
+        update = torch._foreach_div(m, denom)
+        torch._foreach_mul_(update, group["lr"] / (1 - beta1**step))
+        torch._foreach_sub_(params, update)
+
+
+class Weights(nn.Module):
+    """--compile: w as a module, for Functional: Weights(w)() is w."""
+
+    def __init__(self, w):
+        super().__init__()
+        self.w = w
+
+    def forward(self):
+        return self.w
+
+
+def one_graph_updates(actor, sf, target_heads, w, q_optimizer, actor_optimizer, w_optimizer, args):
+    """--compile: the loop's update (td_target, update_sf; update_w; update_actor, soft_update) as three functions of
+    the batch written for torch.func, the same losses; each compiles to one graph."""
+    fa, fs, fw = Functional(actor, actor_optimizer), Functional(sf, q_optimizer), Functional(Weights(w), w_optimizer)
+    ft, fh = Functional(target_heads), Functional(sf.heads)
+
+    def critic_step(data):
+        next_q_value = td_target(data, fa, fs, target_heads, w.detach(), args.stddev, args.stddev_clip)
+        grads, logged = fs.grad(lambda sf: sf_loss(data, next_q_value, sf, w))
+        fs.adam(grads)
+        return logged
+
+    def w_step(data):  # sf and actor as constants (under no_grad), as update_w has them
+        grads, reward_loss = fw.grad(lambda weights: reward_loss_of(data, sf, actor, weights()))
+        fw.adam(grads)
+        return reward_loss
+
+    def actor_step(data):
+        grads, actor_loss = fa.grad(lambda actor: actor_loss_of(data, actor, fs, w, args.stddev, args.stddev_clip))
+        fa.adam(grads)
+        torch._foreach_lerp_(list(ft.params().values()), list(fh.params().values()), args.tau)  # soft_update
+        return actor_loss
+
+    return critic_step, w_step, actor_step
+
+
 
 
 class Compiled:
@@ -383,9 +490,9 @@ class Compiled:
     script otherwise unchanged. torch.compile compiles at the first calls (the optimizer's step again once its
     state exists), so the wall time of each function's first `warmup` calls is kept in `seconds`, left out of SPS."""
 
-    def __init__(self, fn, cudagraphs=False, warmup=3):
+    def __init__(self, fn, cudagraphs=False, warmup=3, fullgraph=False):
         torch._inductor.config.fallback_random = True  # the plain path's random numbers, not inductor's own
-        self.fn = torch.compile(fn, mode="reduce-overhead" if cudagraphs else None)
+        self.fn = torch.compile(fn, mode="reduce-overhead" if cudagraphs else None, fullgraph=fullgraph)
         self.warmup, self.seconds = warmup, 0.0
 
     def __call__(self, *args):
@@ -534,9 +641,13 @@ if __name__ == "__main__":
         rb = ReplayBuffer(args.buffer_size, obs_dim, act_dim, args.n_step, args.gamma, args.seed)
         stateful = dict(actor=actor, sf=sf, target_heads=target_heads,
                         q_optimizer=q_optimizer, actor_optimizer=actor_optimizer, w_optimizer=w_optimizer, rb=rb)
-        if args.compile or args.cudagraphs:  # the same update functions, compiled (the plain ones are the reference)
+        if args.cudagraphs:  # the same update functions, compiled (the plain ones are the reference)
             td_target, update_sf, update_w, update_actor = compiled = [
                 Compiled(fn, args.cudagraphs) for fn in (td_target, update_sf, update_w, update_actor)]
+        one_graph = args.compile and not args.cudagraphs
+        if one_graph:  # one graph each: the SF update with its target; w's; the actor's with the soft update
+            critic_step, w_step, actor_step = compiled = [Compiled(fn, fullgraph=True) for fn in one_graph_updates(
+                actor, sf, target_heads, w, q_optimizer, actor_optimizer, w_optimizer, args)]
 
         def policy(obs):
             with torch.no_grad():
@@ -613,13 +724,19 @@ if __name__ == "__main__":
             if global_step > args.learning_starts and global_step % args.train_frequency == 0:
                 data = {k: torch.as_tensor(v, device=device) for k, v in rb.sample(args.batch_size).items()}
                 n_updates += 1
-                next_q_value = td_target(data, actor, sf, target_heads, w.detach(), args.stddev, args.stddev_clip)
-                qf1_a_values, qf1_loss, qf2_loss = update_sf(data, next_q_value, sf, w, q_optimizer)
-                if global_step % args.w_train_frequency == 0:
-                    reward_loss = update_w(data, sf, actor, w, w_optimizer)
+                if one_graph:  # the same update as the six lines below, each part one compiled graph
+                    qf1_a_values, qf1_loss, qf2_loss = critic_step(data)
+                    if global_step % args.w_train_frequency == 0:
+                        reward_loss = w_step(data)
+                    actor_loss = actor_step(data)
+                else:
+                    next_q_value = td_target(data, actor, sf, target_heads, w.detach(), args.stddev, args.stddev_clip)
+                    qf1_a_values, qf1_loss, qf2_loss = update_sf(data, next_q_value, sf, w, q_optimizer)
+                    if global_step % args.w_train_frequency == 0:
+                        reward_loss = update_w(data, sf, actor, w, w_optimizer)
 
-                actor_loss = update_actor(data, actor, sf, w, args.stddev, args.stddev_clip, actor_optimizer)
-                soft_update(sf.heads, target_heads, args.tau)
+                    actor_loss = update_actor(data, actor, sf, w, args.stddev, args.stddev_clip, actor_optimizer)
+                    soft_update(sf.heads, target_heads, args.tau)
 
                 if n_updates % 100 == 0:
                     logged = {"losses/qf1_values": qf1_a_values.mean(), "losses/qf1_loss": qf1_loss,
