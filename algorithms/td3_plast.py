@@ -430,12 +430,10 @@ class Functional:
         torch._foreach_lerp_(m, grads, 1 - beta1)
         torch._foreach_mul_(v, beta2)
         torch._foreach_addcmul_(v, grads, grads, 1 - beta2)
-        step = steps[0].double()  # the bias corrections in double, as Adam's Python floats
-        denom = torch._foreach_div(torch._foreach_sqrt(v), torch.sqrt(1 - beta2**step))
-        torch._foreach_add_(denom, group["eps"])
-        update = torch._foreach_div(m, denom)
-        torch._foreach_mul_(update, group["lr"] / (1 - beta1**step))
-        torch._foreach_sub_(params, update)
+        for p, m_k, v_k, step in zip(params, m, v, steps):  # each its own step count (an injected head's starts later)
+            step = step.double()  # the bias corrections in double, as Adam's Python floats
+            denom = (v_k.sqrt() / torch.sqrt(1 - beta2**step)).add_(group["eps"])
+            p.sub_(m_k / denom * (group["lr"] / (1 - beta1**step)))
 
 
 def one_graph_updates(actor, qf, qf_target, q_optimizer, actor_optimizer, args):
