@@ -422,11 +422,13 @@ class EWC:
         return 0.5 * self.lam * (self.fisher * (nn.utils.parameters_to_vector(self.params) - self.anchor) ** 2).sum()
 
     @torch.no_grad()
-    def add_penalty_grad(self):
-        """p.grad += lambda F (theta - theta*): the penalty's gradient, one pass a parameter (autograd: 4x the time)."""
+    def add_penalty_grad(self, grads=None):
+        """p.grad (or grads) += lambda F (theta - theta*): the penalty's gradient, one pass a parameter (autograd: 4x
+        the time)."""
         sizes = [p.numel() for p in self.params]
-        for p, f, a in zip(self.params, self.fisher.split(sizes), self.anchor.split(sizes)):
-            p.grad.addcmul_(f.view_as(p), p - a.view_as(p), value=self.lam)
+        grads = [p.grad for p in self.params] if grads is None else grads
+        for p, g, f, a in zip(self.params, grads, self.fisher.split(sizes), self.anchor.split(sizes)):
+            g.addcmul_(f.view_as(p), p - a.view_as(p), value=self.lam)
 
     @torch.no_grad()
     def update_fisher(self, grads):

@@ -17,17 +17,21 @@ EDITABLE = {  # (base, sibling): the base lines (by a piece of their text) that 
     ("sf.py", "sf_sc.py"): ("def update_sf(", "= update_sf("),
     ("dqn.py", "dqn_sc.py"): ("def update_q(", "= update_q("),
     ("dqn_sf.py", "dqn_sf_sc.py"): ("def update_sf(", "= update_sf("),
-    ("td3.py", "td3_ewc.py"): ("def update_critics(", "= update_critics(", 72),  # the EWC class: 37 lines
-    ("sf.py", "sf_ewc.py"): ("def update_sf(", "= update_sf(", 84),  # + fisher_grad: L_psi is 0.5 mse, F needs mse
-    ("dqn.py", "dqn_ewc.py"): ("def update_q(", "= update_q(", 71),
-    ("dqn_sf.py", "dqn_sf_ewc.py"): ("def update_sf(", "= update_sf(", 71),
-    ("td3.py", "td3_plast.py"): (61,),  # no base line edited; InjectedHead and inject(): ~26 lines
+    ("td3.py", "td3_ewc.py"): ("def update_critics(", "= update_critics(", "def one_graph_updates(", "def critic_step(",
+                               "= critic_step(", "actor_optimizer, args)]", 88),  # the EWC class: 37 lines
+    ("sf.py", "sf_ewc.py"): ("def update_sf(", "= update_sf(", "def one_graph_updates(", "def critic_step(",
+                             "= critic_step(", "w_optimizer, args)]", 97),  # + fisher_grad: L_psi is 0.5 mse
+    ("dqn.py", "dqn_ewc.py"): ("def update_q(", "= update_q(", 73),  # add_penalty_grad as the bodies' (grads)
+    ("dqn_sf.py", "dqn_sf_ewc.py"): ("def update_sf(", "= update_sf(", 73),
+    ("td3.py", "td3_plast.py"): (63,),  # no base line edited; InjectedHead and inject(): ~26 lines
     ("dqn.py", "dqn_plast.py"): (60,),
-    ("td3.py", "td3_cbp.py"): (64,),  # the ContinualBackprop class: ~36 lines; no base line edited
+    # the ContinualBackprop class: ~36 lines; --compile compiles the update functions one by one (CBP's hooks)
+    ("td3.py", "td3_cbp.py"): ("if args.cudagraphs:", "one_graph = args.compile and not args.cudagraphs", 72),
     ("dqn.py", "dqn_cbp.py"): (64,),
     # the forward pass reads psi through Recall (~25 lines); the chain is built without backflow
     ("sf_sc.py", "sf_sc_xattn.py"): ("def forward(self, x, a, w", "return tuple(head(h) @ w", "args.consolidation_lr,",
-                                     92),  # + Recall.sync, as is under --compile; the mask (recall_mask, set_mask)
+                                     "if args.cudagraphs:", "one_graph = args.compile and not args.cudagraphs",
+                                     96),  # --compile: the update functions one by one (Recall's sync)  # + Recall.sync, as is under --compile; the mask (recall_mask, set_mask)
     ("dqn_sf_sc.py", "dqn_sf_sc_xattn.py"): ("def forward(self, x, w", "return self.sf(x, w) @ w",
                                              "args.c1, args.consolidation_lr, fused", 92),
 }
