@@ -7,16 +7,19 @@ from step 5,000, an update every 2 env steps, replay 1M, an evaluation of 10 epi
   training SPS    env steps a second of the steady training loop (TensorBoard wall times of drift/value, from
                   step 6,000 to the end), the evaluations inside that span taken out
   s / evaluation  summary.json's eval_time_s over its number of evaluations (10 episodes, 10,000 env steps each)
-  projection      setup and the random phase as measured, (2M - 5,000) / training SPS, and 200 evaluations
+  projection      setup, the random phase and --compile's compile time as measured, (2M - 5,000) / training SPS,
+                  and 200 evaluations
 --base-root times another checkout's scripts beside this one's (interleaved, one run each a round), so a change
 can be read as a ratio measured side by side.
 
     python benchmarks/paper_length.py --scripts td3 sf_sc
+    python benchmarks/paper_length.py --scripts td3 sf_sc --extra=--compile   # this checkout's runs compiled
     git worktree add ../before <commit> && python benchmarks/paper_length.py --scripts td3 sf_sc --base-root ../before
 """
 import argparse
 import json
 import os
+import shlex
 import subprocess
 import sys
 import tempfile
@@ -53,7 +56,8 @@ def measure(root, script, argv, workdir):
         # the run's own numbers, the wall time less the loop's measured part and the evaluations
         setup = summary["wall_time_s"] - (points[-1].wall_time - before[0].wall_time) - summary["eval_time_s"]
         random_phase = before[-1].wall_time - before[0].wall_time
-        return (steady[-1].step - steady[0].step) / seconds, per_eval, max(setup, 0.0) + random_phase
+        compiling = summary.get("compile_time_s", 0.0)  # at the first updates: outside the steady span
+        return (steady[-1].step - steady[0].step) / seconds, per_eval, max(setup, 0.0) + random_phase + compiling
 
 
 def main():
@@ -64,6 +68,7 @@ def main():
     parser.add_argument("--batch-size", type=int, default=64)
     parser.add_argument("--rounds", type=int, default=1, help="interleaved rounds (the median is projected)")
     parser.add_argument("--base-root", default=None, help="also time this checkout's scripts, side by side")
+    parser.add_argument("--extra", default="", help="more flags for this checkout's runs: --extra=\"FLAGS\"")
     cli = parser.parse_args()
     if cli.steps < 20_000 or cli.steps % EVAL_EVERY:
         parser.error("--steps must be a multiple of 10,000 and >= 20,000")
@@ -76,11 +81,13 @@ def main():
         for r in range(cli.rounds):
             for script in cli.scripts:
                 for name, root in roots:
-                    results[name, script].append(measure(root, script, argv, workdir))
+                    extra = shlex.split(cli.extra) if name == "this" else []
+                    results[name, script].append(measure(root, script, argv + extra, workdir))
                     sps, per_eval, before = results[name, script][-1]
                     print(f"round {r + 1}: {script} ({name}): training {sps:.0f} SPS, {per_eval:.1f} s an "
-                          f"evaluation, {before:.0f} s setup and random phase", flush=True)
-    print(f"\n2M steps at hidden {cli.hidden_dim}, batch {cli.batch_size}, projected from {cli.steps} steps "
+                          f"evaluation, {before:.0f} s setup, random phase and compiling", flush=True)
+    print(f"\n2M steps at hidden {cli.hidden_dim}, batch {cli.batch_size}{(' ' + cli.extra) if cli.extra else ''}, "
+          f"projected from {cli.steps} steps "
           f"({cli.rounds} round(s), median), load average {os.getloadavg()[0]:.1f} at the end:")
     print("| script | checkout | training SPS | training min | s / evaluation | evaluations min | total min |")
     print("| --- | --- | ---: | ---: | ---: | ---: | ---: |")
