@@ -391,34 +391,30 @@ class Functional:
     """--compile: `module` called on its parameters as plain tensors, and Adam's step as foreach ops on `optimizer`'s
     own state, so that a whole update (forward, backward by torch.func, Adam) traces as one graph
     (docs/benchmarks.md#one-compiled-graph-an-update). The tensors are the module's parameters and the optimizer's
-    state, updated in place: checkpoints and the rest of the loop see the module and its optimizer as ever.
+    state, updated in place: checkpoints and the rest of the loop see the module and its optimizer as ever. Built
+    after whatever moves the parameters' storage (Consolidation), and again after the module changes (an injection).
     torch.optim.Adam's arithmetic (no weight decay), in another order than its fused kernel: the same numbers to
     rounding."""
 
     def __init__(self, module, optimizer=None):
         self.module, self.optimizer = module, optimizer
-
-    def params(self):
-        return {n: p.detach() for n, p in self.module.named_parameters()}  # the same storage: in place is theirs
-
-    def trained(self):
-        """{name: (parameter, its plain tensor)} of the parameters that train (requires_grad)."""
-        return {n: (p, p.detach()) for n, p in self.module.named_parameters() if p.requires_grad}
+        self.params = {n: p.detach() for n, p in module.named_parameters()}  # the same storage: in place is theirs
+        self.trained = {n: (p, self.params[n]) for n, p in module.named_parameters() if p.requires_grad}
 
     def __call__(self, *inputs):
-        return functional_call(self.module, self.params(), inputs)
+        return functional_call(self.module, self.params, inputs)
 
     def grad(self, loss_fn):
         """(gradient, logged) of loss_fn(module) -> (loss, logged) in the trained parameters, the module called on
         the traced parameters."""
-        params, trained = self.params(), {n: x for n, (_, x) in self.trained().items()}
+        params, trained = self.params, {n: x for n, (_, x) in self.trained.items()}
         grads, (_, logged) = grad_and_value(
             lambda t: loss_fn(lambda *x: functional_call(self.module, {**params, **t}, x)), has_aux=True)(trained)
         return list(grads.values()), logged
 
     def adam(self, grads):
         """One Adam step of the trained parameters along `grads` (the order of `grad`'s)."""
-        trained, state = self.trained().values(), self.optimizer.state
+        trained, state = self.trained.values(), self.optimizer.state
         for p, x in trained:  # Adam's state as its first step makes it
             if p not in state:
                 state[p] = dict(step=torch.tensor(0.0), exp_avg=torch.zeros_like(x), exp_avg_sq=torch.zeros_like(x))
@@ -450,7 +446,7 @@ def one_graph_updates(actor, qf, qf_target, q_optimizer, actor_optimizer, args):
     def actor_step(data):
         grads, actor_loss = fa.grad(lambda actor: actor_loss_of(data, actor, fq, args.stddev, args.stddev_clip))
         fa.adam(grads)
-        torch._foreach_lerp_(list(ft.params().values()), list(fq.params().values()), args.tau)  # soft_update
+        torch._foreach_lerp_(list(ft.params.values()), list(fq.params.values()), args.tau)  # soft_update
         return actor_loss
 
     return critic_step, actor_step
@@ -643,6 +639,10 @@ if __name__ == "__main__":
         if checkpoint:  # everything as it was at the end of the checkpoint's step, the running episode included
             if checkpoint["loop"]["injected"]:  # the injected structure first: the state dicts below fill it
                 injected = bool(inject(networks, args.init))
+                if one_graph:  # the new heads' parameters: the one-graph functions built (and compiled) again
+                    critic_step, actor_step = new = [Compiled(fn, fullgraph=True) for fn in one_graph_updates(
+                        actor, qf, qf_target, q_optimizer, actor_optimizer, args)]
+                    compiled += new
             for name, obj in stateful.items():
                 obj.load_state_dict(checkpoint[name])
             env.unwrapped.load_state_dict(checkpoint["env"])
@@ -734,6 +734,10 @@ if __name__ == "__main__":
             if not injected and global_step >= injection_step:  # paper Appendix "Plasticity Injection Model"
                 injected = bool(inject(networks, args.init))
                 print(f"plasticity injection at the end of step {global_step}", file=sys.stderr, flush=True)
+                if one_graph:  # the new heads' parameters: the one-graph functions built (and compiled) again
+                    critic_step, actor_step = new = [Compiled(fn, fullgraph=True) for fn in one_graph_updates(
+                        actor, qf, qf_target, q_optimizer, actor_optimizer, args)]
+                    compiled += new
             if checkpoint_due or stop_requested:  # a periodic one at an episode's end, Ctrl-C's at any step
                 next_checkpoint = (global_step // every + 1) * every if checkpoint_due else next_checkpoint
                 writer.flush()  # what was logged up to here is kept; a resumed run purges only later steps

@@ -67,8 +67,8 @@ def eager_update(name, module, n, step):
 
 
 def one_graph(name, module, n, compile=False):
-    """The script's one-graph functions (built once, before any update and before the injection, as the script
-    builds them), as one update of the batch a call."""
+    """The script's one-graph functions, built as the script builds them (before any update; td3_plast again after
+    its injection), as one update of the batch a call."""
     ewc = (n["ewc"],) if "ewc" in n else ()
     if name.startswith("td3"):
         steps = module.one_graph_updates(n["actor"], n["qf"], n["qf_target"], n["q_optimizer"],
@@ -118,6 +118,7 @@ def run(name, compile=False, functional=True):
         if name == "td3_plast" and step == INJECT_AT:
             module.inject([(n["qf"], n["qf_target"], n["q_optimizer"]),
                            (n["actor"], copy.deepcopy(n["actor"]), n["actor_optimizer"])], "orthogonal")
+            update = one_graph(name, module, n, compile) if functional else None
         update(step) if functional else eager_update(name, module, n, step)
     return state(n)
 

@@ -23,7 +23,7 @@ EDITABLE = {  # (base, sibling): the base lines (by a piece of their text) that 
                              "= critic_step(", "w_optimizer, args)]", 97),  # + fisher_grad: L_psi is 0.5 mse
     ("dqn.py", "dqn_ewc.py"): ("def update_q(", "= update_q(", 73),  # add_penalty_grad as the bodies' (grads)
     ("dqn_sf.py", "dqn_sf_ewc.py"): ("def update_sf(", "= update_sf(", 73),
-    ("td3.py", "td3_plast.py"): (63,),  # no base line edited; InjectedHead and inject(): ~26 lines
+    ("td3.py", "td3_plast.py"): (71,),  # no base line edited; InjectedHead, inject() and the rebuilt one graph
     ("dqn.py", "dqn_plast.py"): (60,),
     # the ContinualBackprop class: ~36 lines; --compile compiles the update functions one by one (CBP's hooks)
     ("td3.py", "td3_cbp.py"): ("if args.cudagraphs:", "one_graph = args.compile and not args.cudagraphs", 72),
