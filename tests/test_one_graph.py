@@ -1,4 +1,4 @@
-"""--compile's one graph an update (docs/benchmarks.md#one-compiled-graph-an-update): each body script's
+"""--compile's one graph an update (docs/benchmarks.md#one-graph-an-update-under---compile): each body script's
 one_graph_updates, the same losses written for torch.func with Adam's step as foreach ops on the optimizer's own
 state, gives the eager update functions' numbers (those are checked by hand in tests/test_continuous.py) over many
 updates: every parameter, the target's, Adam's moments and step, and the mechanism's own state (the chain's slow
