@@ -495,11 +495,11 @@ def update_actor(data, actor, sf, w, stddev, stddev_clip, actor_optimizer):
 class Functional:
     """--compile: `module` called on its parameters as plain tensors, and Adam's step as foreach ops on `optimizer`'s
     own state, so that a whole update (forward, backward by torch.func, Adam) traces as one graph
-    (docs/benchmarks.md#one-graph-an-update-under---compile). The tensors are the module's parameters and the optimizer's
-    state, updated in place: checkpoints and the rest of the loop see the module and its optimizer as ever. Built
-    after whatever moves the parameters' storage (Consolidation), and again after the module changes (an injection).
-    torch.optim.Adam's arithmetic (no weight decay), in another order than its fused kernel: the same numbers to
-    rounding."""
+    (docs/benchmarks.md#one-graph-an-update-under---compile). The tensors are the module's parameters and the
+    optimizer's state, updated in place: checkpoints and the rest of the loop see the module and its optimizer as
+    ever. Built after whatever moves the parameters' storage (Consolidation), and again after the module changes (an
+    injection). torch.optim.Adam's arithmetic (no weight decay), in another order than its fused kernel: the same
+    numbers to rounding."""
 
     def __init__(self, module, optimizer=None):
         self.module, self.optimizer = module, optimizer
