@@ -455,7 +455,6 @@ def one_graph_updates(actor, sf, target_heads, w, q_optimizer, actor_optimizer, 
     """--compile: the loop's update (td_target, update_sf; update_w; update_actor, soft_update) as three functions of
     the batch written for torch.func, the same losses; each compiles to one graph."""
     fa, fs, fw = Functional(actor, actor_optimizer), Functional(sf, q_optimizer), Functional(Weights(w), w_optimizer)
-    ft, fh = Functional(target_heads), Functional(sf.heads)
 
     def critic_step(data):
         next_q_value = td_target(data, fa, fs, target_heads, w.detach(), args.stddev, args.stddev_clip)
@@ -471,7 +470,7 @@ def one_graph_updates(actor, sf, target_heads, w, q_optimizer, actor_optimizer, 
     def actor_step(data):
         grads, actor_loss = fa.grad(lambda actor: actor_loss_of(data, actor, fs, w, args.stddev, args.stddev_clip))
         fa.adam(grads)
-        torch._foreach_lerp_(list(ft.params.values()), list(fh.params.values()), args.tau)  # soft_update
+        soft_update(sf.heads, target_heads, args.tau)
         return actor_loss
 
     return critic_step, w_step, actor_step

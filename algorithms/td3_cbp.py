@@ -440,10 +440,10 @@ class Functional:
 def one_graph_updates(actor, qf, qf_target, q_optimizer, actor_optimizer, args):
     """--compile: the loop's update (td_target, update_critics; update_actor, soft_update) as two functions of the
     batch written for torch.func, the same losses; each compiles to one graph."""
-    fa, fq, ft = Functional(actor, actor_optimizer), Functional(qf, q_optimizer), Functional(qf_target)
+    fa, fq = Functional(actor, actor_optimizer), Functional(qf, q_optimizer)
 
     def critic_step(data):
-        next_q_value = td_target(data, fa, ft, args.stddev, args.stddev_clip)
+        next_q_value = td_target(data, fa, qf_target, args.stddev, args.stddev_clip)
         grads, logged = fq.grad(lambda qf: critic_loss(data, next_q_value, qf))
         fq.adam(grads)
         return logged
@@ -451,7 +451,7 @@ def one_graph_updates(actor, qf, qf_target, q_optimizer, actor_optimizer, args):
     def actor_step(data):
         grads, actor_loss = fa.grad(lambda actor: actor_loss_of(data, actor, fq, args.stddev, args.stddev_clip))
         fa.adam(grads)
-        torch._foreach_lerp_(list(ft.params.values()), list(fq.params.values()), args.tau)  # soft_update
+        soft_update(qf, qf_target, args.tau)
         return actor_loss
 
     return critic_step, actor_step

@@ -50,16 +50,15 @@ def build(name, module):
 
 def eager_update(name, module, n, step):
     data = batch(seed=step)
+    extra = ((n["consolidation"],) if "consolidation" in n else (n["ewc"], step) if "ewc" in n else ())
     if name.startswith("td3"):
         y = module.td_target(data, n["actor"], n["qf_target"], ARGS.stddev, ARGS.stddev_clip)
-        extra = ((n["consolidation"],) if "consolidation" in n else (n["ewc"], step) if "ewc" in n else ())
         module.update_critics(data, y, n["qf"], n["q_optimizer"], *extra)
         module.update_actor(data, n["actor"], n["qf"], ARGS.stddev, ARGS.stddev_clip, n["actor_optimizer"])
         module.soft_update(n["qf"], n["qf_target"], ARGS.tau)
         return
     y = module.td_target(data, n["actor"], n["sf"], n["target_heads"], n["w"].detach(), ARGS.stddev,
                          ARGS.stddev_clip)
-    extra = ((n["consolidation"],) if "consolidation" in n else (n["ewc"], step) if "ewc" in n else ())
     module.update_sf(data, y, n["sf"], n["w"], n["q_optimizer"], *extra)
     module.update_w(data, n["sf"], n["actor"], n["w"], n["w_optimizer"])
     module.update_actor(data, n["actor"], n["sf"], n["w"], ARGS.stddev, ARGS.stddev_clip, n["actor_optimizer"])
