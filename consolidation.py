@@ -103,11 +103,6 @@ def fused_sq_distances(live, *rows):
     return torch.stack([(x[i + 1] - x[i]).square().sum() for i in range(len(x) - 1)] + [x[-1].square().sum()])
 
 
-def fused_sq_distance(live, row):
-    """||row - live||^2, one pass."""
-    return (row - live.to(row.dtype)).square().sum()
-
-
 @functools.cache
 def compiled(fn):
     """fn under torch.compile, built at the first Consolidation(fused=True) (importing the compiler is slow)."""
@@ -180,6 +175,7 @@ class Consolidation:
             flow = 1.0 / scaling  # g, one flow for every link
             self.g = torch.full((K,), flow, dtype=torch.float64)
             self.timescales = torch.tensor([math.ceil(c / (flow * lr)) for c in caps[:K]], dtype=torch.float64)
+            self._recall_times = self.timescales[:-1].tolist()  # T_0..T_{K-2}, read at every step's mask
             # per-move coefficients lr g / c (the authors scale g / c by the consolidation lr)
             self._recall = [flow / caps[1] * lr * backflow] + [flow / caps[i + 1] * lr for i in range(1, K - 1)]
             self._forward = [flow / caps[i] * lr for i in range(1, K)]
@@ -214,11 +210,11 @@ class Consolidation:
         self.fused = fused
         self._urows = self._u.unbind(0)  # u_1..u_K, views made once (the plain sweep indexes them 3 times a move)
         self._rows = self._urows[1:]  # u_2..u_K as separate inputs: the compiler then fuses per column
-        self._sq_distances, self._sq_distance = fused_sq_distances, fused_sq_distance  # the clip's bounds
+        self._sq_distances = fused_sq_distances  # the clip's carried bounds, re-measured
         if fused:  # the same step as one compiled pass over the chain, in place
             self._fused_step = compiled(fused_step if chain == "paper" else fused_authors_step)
             if chain == "authors" and self.clip:
-                self._sq_distances, self._sq_distance = compiled(fused_sq_distances), compiled(fused_sq_distance)
+                self._sq_distances = compiled(fused_sq_distances)
 
     def step_matrix(self, m=None):
         """(K, K) float64 CPU: one step without clip as a matrix, U <- M U, for the recall mask m ((K,) of 0/1;
@@ -241,7 +237,7 @@ class Consolidation:
         """(K,) python floats: the recall mask at the next step (update count n = update_step)."""
         if self.chain == "paper" or not self.recall_mask:
             return (1.0,) * self.num_variables
-        return (1.0,) + tuple(float(t < self.update_step) for t in self.timescales[:-1].tolist())
+        return (1.0,) + tuple(float(t < self.update_step) for t in self._recall_times)
 
     def _mask_state(self):
         """(mask tensor, coefficient tensor, coefficient list) for the current mask, cached per mask state."""
@@ -261,8 +257,7 @@ class Consolidation:
         return self._mask_state()[0].clone()
 
     @torch.compiler.disable  # called from a compiled update function, it runs as is (the fused path compiles itself)
-    @torch.no_grad()
-    def step(self):
+    def step(self):  # no torch.no_grad: `live` and the rows never require grad (its decorator cost 5 us a step)
         """One consolidation step on [u_1^{t+1/2}; u_2^t; ...; u_K^t]; u_1^{t+1} lands in the live params."""
         if any(p.data_ptr() != ptr for p, ptr in zip(self.params, self._ptrs)):
             raise RuntimeError("a parameter no longer views Consolidation.live (was .data re-pointed, e.g. by "
@@ -320,7 +315,7 @@ class Consolidation:
         """Whether no move of this sweep can reach the clip, from bounds on the neighbouring rows' distances:
         D_0 = ||u_1 - u_2|| measured now, D_1..D_{K-2} and ||u_K|| carried (or measured when near the clip)."""
         K, thr = self.num_variables, (self.clip - CLIP_EPS) * (1 - 1e-6)  # margin for the norms' rounding
-        d0 = self._sq_distance(self.live, self._rows[0]).item() ** 0.5
+        d0 = torch.linalg.vector_norm(self._rows[0] - self.live).item()  # eager: 8 us, compiled 13 (its guards)
         for measured in (False, True):
             if measured or self._bounds is None or self._version != self.hidden._version:
                 dist = self._sq_distances(self.live, *self._rows).sqrt().tolist()
