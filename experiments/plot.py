@@ -16,6 +16,7 @@ and per env id throughput_{env}.png (SPS per method); results.md holds one table
 numbers behind every figure.
 
     python experiments/plot.py runs/paper --export runs.json   # the finished runs' numbers in one file
+    python experiments/plot.py runs/paper --export runs.json --merge  # into it: its runs with no folder kept
     python experiments/plot.py runs.json --out figures/paper      # the same figures from that file
     python experiments/plot.py runs.json --seeds 2 3 4 --out figs  # only some seeds (a pilot's left out)
 
@@ -154,8 +155,10 @@ def name_methods(runs):
     return runs
 
 
-def export(runs, path):
-    """Write the finished runs (cell fields, summary without machine paths, attention series) into one JSON file."""
+def export(runs, path, merge=False):
+    """Write the finished runs (cell fields, summary without machine paths, attention series) into one JSON file.
+    merge: keep the records the file already holds for runs that `runs` lacks (their folders lost with a machine:
+    the export is the lasting record); a run in both is taken from `runs`. Returns (written, kept from the file)."""
     records = []
     for run in runs:
         if run["summary"].get("status") != "ok":
@@ -164,9 +167,16 @@ def export(runs, path):
         summary = {k: v for k, v in run["summary"].items() if k != "args"}
         records.append({**{k: run[k] for k in CELL_FIELDS}, "summary": summary, "args": args,
                         "provenance": run.get("provenance"), "attention": attention_series(run)})
+    kept = kept_records(records, json.loads(Path(path).read_text())["runs"]) if merge else []
     Path(path).parent.mkdir(parents=True, exist_ok=True)
-    Path(path).write_text(json.dumps(dict(runs=sorted(records, key=lambda r: r["name"])), indent=0))
-    return len(records)
+    Path(path).write_text(json.dumps(dict(runs=sorted(records + kept, key=lambda r: r["name"])), indent=0))
+    return len(records), len(kept)
+
+
+def kept_records(new, old):
+    """The records of `old` whose run (by name) is not in `new`: what a merge keeps of a file's earlier records."""
+    names = {r["name"] for r in new}
+    return [r for r in old if r["name"] not in names]
 
 
 def run_id(run):
@@ -587,7 +597,12 @@ def main(argv=None):
     p.add_argument("--seeds", nargs="+", type=int, help="only these seeds (default: all)")
     p.add_argument("--export", metavar="FILE", help="write the finished runs' numbers into FILE (JSON) instead of "
                    "the figures")
+    p.add_argument("--merge", action="store_true", help="with --export: keep the runs FILE already holds that the "
+                   "runs folder no longer has (a folder lost with its machine); a run in both comes from the folder")
     args = p.parse_args(argv)
+    if args.merge and not (args.export and Path(args.export).is_file()):
+        print("error: --merge needs --export FILE, an existing export to merge into", file=sys.stderr)
+        return 2
     runs_dir = Path(args.runs_dir)
     if not runs_dir.exists():
         print(f"error: no such folder or file: {runs_dir}", file=sys.stderr)
@@ -604,8 +619,13 @@ def main(argv=None):
         print(f"error: no finished run (summary.json with status ok) under {runs_dir}", file=sys.stderr)
         return 2
     if args.export:
-        n = export(runs, args.export)
-        print(f"{n} finished runs in {args.export}", file=sys.stderr)
+        try:
+            n, kept = export(runs, args.export, merge=args.merge)
+        except (ValueError, KeyError, TypeError) as e:
+            print(f"error: {args.export} is not a file written by --export ({e!r}); nothing written", file=sys.stderr)
+            return 2
+        print(f"{n} finished runs in {args.export}" + (f", and {kept} kept from it" if args.merge else ""),
+              file=sys.stderr)
         return 0
     out = Path(args.out) if args.out else (runs_dir.parent if runs_dir.is_file() else runs_dir) / "figures"
     figures = make_figures(runs, out)

@@ -1068,6 +1068,42 @@ def test_an_export_holds_no_paths_and_gives_the_same_figures_as_the_run_folders(
     assert plot.main([str(tmp_path / "bad.json")]) == 2
 
 
+def test_an_export_merged_keeps_the_runs_whose_folders_are_gone_and_takes_the_rest_from_the_folders(tmp_path):
+    """A runs folder lost with its machine: --merge keeps what the export holds of it, and a run in both the export
+    and the folder is the folder's (its newer numbers); without --merge the export is the folder's alone."""
+    runs_dir = tmp_path / "runs"
+    fake_runs(runs_dir)
+    out = tmp_path / "runs.json"
+    assert plot.main([str(runs_dir), "--export", str(out), "--merge"]) == 2 and not out.exists()  # nothing to merge
+    assert plot.main([str(runs_dir), "--export", str(out)]) == 0
+    records = json.loads(out.read_text())["runs"]
+    gone = dict(records[0], name="td3__cheetah__periodic__severe__default__s9", seed=9)
+    stale = dict(records[1], summary={"status": "ok", "stale": True})
+    out.write_text(json.dumps(dict(runs=[gone, stale])))
+    assert plot.main([str(runs_dir), "--export", str(out), "--merge"]) == 0
+    merged = json.loads(out.read_text())["runs"]
+    assert [r["name"] for r in merged] == sorted(r["name"] for r in [*records, gone])
+    assert [r for r in merged if r["name"] == gone["name"]] == [gone]
+    assert [r for r in merged if r["name"] == stale["name"]] == [records[1]]  # the folder's, not the stale record
+    assert plot.kept_records([{"name": "a"}], [{"name": "a", "x": 1}, {"name": "b"}]) == [{"name": "b"}]
+    out.write_text("[1, 2]")
+    assert plot.main([str(runs_dir), "--export", str(out), "--merge"]) == 2 and out.read_text() == "[1, 2]"
+
+
+def test_the_rest_of_the_length_grid_is_the_grid_less_its_exported_runs_in_the_same_order():
+    """length_rest.toml (after the runs folder was lost) runs the cells of length.toml that the export lacks, with
+    the same flags, in the same order: no cell added, dropped or moved."""
+    grid = ROOT / "experiments" / "reproduction"
+    done = {r["name"] for r in json.loads((ROOT / "docs" / "reproduction_length" / "runs.json").read_text())["runs"]}
+    full, rest = sweep.load_grid(grid / "length.toml"), sweep.load_grid(grid / "length_rest.toml")
+    assert len(done) >= 15 and done <= {r.name for r in full}
+    assert rest == [r for r in full if r.name not in {
+        "td3__cheetah__periodic__severe__w64__s2", *(f"{s}__cheetah__periodic__severe__w64__s{i}" for s in
+                                                      ("td3", "td3_sc") for i in range(2, 7)),
+        *(f"td3__cheetah__periodic__severe__w128__s{i}" for i in (2, 3, 4)),
+        *(f"td3_sc__cheetah__periodic__severe__w128__s{i}" for i in (2, 3))}]
+
+
 # Subprocess sweeps -----------------------------------------------------------------------------------------------
 FAKE = FAKE_SCRIPT_ARGS + '''a = p.parse_args()
 with open(os.environ["FAKE_LOG"], "a") as f:
