@@ -206,6 +206,9 @@ class Consolidation:
         self.hidden = self._u[1:]
         self._ptrs = [p.data_ptr() for p in self.params]
         self._masks, self._bounds = {}, None  # per mask state: (mask tensor, coef tensor); carried distance bounds
+        self._mask_now, self._mask_span = None, (0, 0)  # the current mask state and the update counts it holds for
+        self._path = None  # bound on the length of the path u_2, ..., u_K, 0 (the clip check's first test)
+        self._version = None  # hidden's version counter after the last step: a write since then resets the bounds
         self.fallbacks = 0  # authors' fused steps that ran the plain sweep because a clip might bind
         self.fused = fused
         self._urows = self._u.unbind(0)  # u_1..u_K, views made once (the plain sweep indexes them 3 times a move)
@@ -240,8 +243,14 @@ class Consolidation:
         return (1.0,) + tuple(float(t < self.update_step) for t in self._recall_times)
 
     def _mask_state(self):
-        """(mask tensor, coefficient tensor, coefficient list) for the current mask, cached per mask state."""
+        """(mask tensor, coefficient tensor, coefficient list, largest |coefficient|) for the current mask, cached
+        per mask state; the state is looked up only when the update count leaves the span it holds for."""
+        n, (first, end) = self.update_step, self._mask_span
+        if first <= n < end:
+            return self._mask_now
         m = self._mask_values()
+        later = [t for t in self._recall_times if t >= n] if self.chain == "authors" and self.recall_mask else []
+        self._mask_span = (n, int(min(later)) + 1 if later else math.inf)  # mask_{k+1} = [T_k < n] opens at T_k + 1
         if m not in self._masks:
             device, dtype = self.live.device, self._u.dtype
             coef = [self._recall[0] * m[1]] if self.chain == "authors" else []
@@ -249,8 +258,9 @@ class Consolidation:
                 coef.append(self._forward[i - 1])
                 coef.append(self._recall[i] * m[i + 1] if i < self.num_variables - 1 else -self._leak)
             self._masks[m] = (torch.tensor(m, dtype=self.live.dtype, device=device),
-                              torch.tensor(coef, dtype=dtype, device=device), coef)
-        return self._masks[m]
+                              torch.tensor(coef, dtype=dtype, device=device), coef, max(map(abs, coef), default=0.0))
+        self._mask_now = self._masks[m]
+        return self._mask_now
 
     def mask(self):
         """(K,) tensor (params' dtype and device): 1 where u_k may be recalled at the next step, mask[0] = 1."""
@@ -278,10 +288,10 @@ class Consolidation:
         self.update_step += 1
 
     def _authors_step(self):
-        _, coef_t, coef = self._mask_state()
+        _, coef_t, coef, a_max = self._mask_state()
         # a clip that cannot bind scales every move by exactly 1, so it is skipped where the check costs no sync
         check = self.fused or self.live.device.type == "cpu"
-        clip = self.clip and not (check and self._clip_cannot_bind(coef))
+        clip = self.clip and not (check and self._clip_cannot_bind(coef, a_max))
         if clip:
             self.fallbacks += self.fused
             self._bounds = None  # re-measured at the next step
@@ -311,13 +321,22 @@ class Consolidation:
         self.live.copy_(u[0])  # u_1^{t+1}, rounded once into the live params
         self._version = self.hidden._version
 
-    def _clip_cannot_bind(self, coef):
+    def _clip_cannot_bind(self, coef, a_max=math.inf):
         """Whether no move of this sweep can reach the clip, from bounds on the neighbouring rows' distances:
-        D_0 = ||u_1 - u_2|| measured now, D_1..D_{K-2} and ||u_K|| carried (or measured when near the clip)."""
+        D_0 = ||u_1 - u_2|| measured now, D_1..D_{K-2} and ||u_K|| carried (or measured when near the clip).
+        First test: every move takes a beaker a share a <= 1 of the way toward its neighbour on the path u_1, u_2,
+        ..., u_K, 0, so no move is longer than a_max times the path's length, and no move lengthens the path (the
+        triangle inequality); the path is D_0 plus the hidden rows' part, carried from step to step. Where that
+        test fails, each move is bounded on its own (a few dozen float operations in Python)."""
         K, thr = self.num_variables, (self.clip - CLIP_EPS) * (1 - 1e-6)  # margin for the norms' rounding
         d0 = torch.linalg.vector_norm(self._rows[0] - self.live).item()  # eager: 8 us, compiled 13 (its guards)
+        fresh = self._version == self.hidden._version  # no one wrote u_2..u_K since the last step
+        if self._path is not None and fresh and a_max <= 1.0 and a_max * (d0 + self._path) <= thr:
+            self._path += d0  # the hidden part after the sweep is no longer than the whole path before it
+            self._bounds = None  # the move-by-move bounds were not carried: measured when next needed
+            return True
         for measured in (False, True):
-            if measured or self._bounds is None or self._version != self.hidden._version:
+            if measured or self._bounds is None or not fresh:
                 dist = self._sq_distances(self.live, *self._rows).sqrt().tolist()
                 bounds = dist[1:]
             else:
@@ -336,8 +355,10 @@ class Consolidation:
                 # after the sweep: ||x_i - x_{i+1}|| <= old + both displacements; ||x_{K-1}|| <= old + its own
                 self._bounds = [b + disp[i] + (disp[i + 1] if i + 1 < K else 0.0)
                                 for i, b in enumerate(bounds, 1)]
+                self._path = sum(self._bounds)
                 return True
             if measured:
+                self._path = None
                 return False
         return False
 
@@ -375,4 +396,4 @@ class Consolidation:
         self.live.copy_(u[0])
         self.hidden.copy_(u[1:])
         self.update_step = int(d.get("update_step", 0))  # the paper chain's step does not depend on it
-        self._bounds = None
+        self._bounds = self._path = None

@@ -670,14 +670,39 @@ def test_authors_plain_step_skips_only_a_clip_that_cannot_bind():
     N = sum(p.numel() for p in nets[0].parameters())
     init = [0.3 * torch.randn(N, generator=gen) for _ in range(K - 1)]
     skipping, clipping = (Consolidation(list(net.parameters()), K, init=init) for net in nets)
-    clipping._clip_cannot_bind = lambda coef: False  # every move measured and clipped, as the reference sweep
-    bound_check, skipped = skipping._clip_cannot_bind, []
-    skipping._clip_cannot_bind = lambda coef: skipped.append(bound_check(coef)) or skipped[-1]
+    clipping._clip_cannot_bind = lambda coef, a_max: False  # every move measured and clipped, as the reference
+    bound_check, skipped, measured = skipping._clip_cannot_bind, [], []
+    skipping._clip_cannot_bind = lambda coef, a_max: skipped.append(bound_check(coef, a_max)) or skipped[-1]
+    sq_distances = skipping._sq_distances
+    skipping._sq_distances = lambda *rows: measured.append(len(skipped)) or sq_distances(*rows)
     for t in range(300):
         push = torch.randn(N, generator=gen) * 1e-2 + {150: 1e3, 151: -1e3}.get(t, 0.0)
         for c in (skipping, clipping):
             c.live.add_(push)
             c.step()
         assert torch.equal(skipping.rows(), clipping.rows()), t
+        if skipping._path is not None:  # the carried path bound holds: u_2, ..., u_K, 0 is no longer than it
+            rows = skipping.rows()[1:]
+            path = sum(torch.linalg.vector_norm(rows[i + 1] - rows[i]).item() for i in range(K - 2))
+            assert path + torch.linalg.vector_norm(rows[-1]).item() <= skipping._path * (1 + 1e-12), t
     assert not skipped[150] and sum(skipped) >= 290, (skipped[148:154], sum(skipped))  # skipped but at the push
+    # the path test spares the row distances but at the first step, around the push, and as its bound grows
+    assert measured[0] == 0 and 150 in measured and len(measured) <= 10, measured
     assert torch.equal(flat(nets[0]), flat(nets[1]))
+
+
+def test_the_mask_state_follows_the_update_count_both_ways():
+    """The cached mask holds for the span of update counts it is valid for, and a state loaded from an earlier
+    count (a resume) gets that count's mask, not the cached later one."""
+    K = 9
+    a, fresh = Consolidation([torch.zeros(4)], K), Consolidation([torch.zeros(4)], K)
+    masks = {}
+    for n in range(5200):
+        masks[n] = a.mask()
+        a.step()
+    assert masks[20].tolist() == [1.0] + [0.0] * 8 and masks[21].tolist() == [1.0, 1.0] + [0.0] * 7
+    assert masks[2561].tolist() == [1.0] * K and a._mask_span == (2561, math.inf)  # T_7 = 2,560: the last
+    for n in (30, 0, 2561, 40, 41):
+        a.load_state_dict({**a.state_dict(), "update_step": n})
+        fresh.update_step = n
+        assert torch.equal(a.mask(), masks[n]) and torch.equal(fresh.mask(), masks[n]), n
