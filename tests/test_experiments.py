@@ -1090,18 +1090,19 @@ def test_an_export_merged_keeps_the_runs_whose_folders_are_gone_and_takes_the_re
     assert plot.main([str(runs_dir), "--export", str(out), "--merge"]) == 2 and out.read_text() == "[1, 2]"
 
 
-def test_the_rest_of_the_length_grid_is_the_grid_less_its_exported_runs_in_the_same_order():
-    """length_rest.toml (after the runs folder was lost) runs the cells of length.toml that the export lacks, with
-    the same flags, in the same order: no cell added, dropped or moved."""
+def test_the_rest_of_the_length_grid_is_the_grid_less_its_exported_and_cut_runs_in_the_same_order():
+    """length_rest.toml (since the runs folder was lost) runs the cells of length.toml less its cut cells (width 256
+    at 2M steps) and less some exported runs, with the same flags, in the same order: no cell added or moved, and
+    none dropped that the export lacks."""
     grid = ROOT / "experiments" / "reproduction"
     done = {r["name"] for r in json.loads((ROOT / "docs" / "reproduction_length" / "runs.json").read_text())["runs"]}
     full, rest = sweep.load_grid(grid / "length.toml"), sweep.load_grid(grid / "length_rest.toml")
-    assert len(done) >= 15 and done <= {r.name for r in full}
-    assert rest == [r for r in full if r.name not in {
-        "td3__cheetah__periodic__severe__w64__s2", *(f"{s}__cheetah__periodic__severe__w64__s{i}" for s in
-                                                      ("td3", "td3_sc") for i in range(2, 7)),
-        *(f"td3__cheetah__periodic__severe__w128__s{i}" for i in (2, 3, 4)),
-        *(f"td3_sc__cheetah__periodic__severe__w128__s{i}" for i in (2, 3))}]
+    kept = [r for r in full if r.flag_set != "w256"]
+    assert len(done) >= 16 and done <= {r.name for r in kept} and len(kept) == len(full) - 6
+    names = {r.name for r in rest}
+    assert rest == [r for r in kept if r.name in names]
+    assert {r.name for r in kept} - names <= done
+    assert not names & done  # an exported run is not run again: its folder may be gone
 
 
 # Subprocess sweeps -----------------------------------------------------------------------------------------------
