@@ -580,6 +580,8 @@ def test_length_tables_by_hand(tmp_path):
     ran = [r for r in rows.values() if r["p"] is not None]
     assert len(ran) == 2 and all(r["holm"] == pytest.approx(2 * r["p"]) or r["holm"] == r["p"] for r in ran)
     assert rows[(("td3_sc", "w128"), ("td3", "w128"))]["holm_verdict"] == "pending"  # not run: not in Holm's m
+    cut = rows[(("td3_sc", "w256"), ("td3", "w256"))]
+    assert cut["paired_verdict"] == cut["holm_verdict"] == "cut" and cut["p"] is None
     gaps = length.gaps_by_cycle(by_cell)
     assert set(gaps) == {("td3_sc", "w64")}  # the diagnostic has no SC cell; K = 5's base (take two's TD3) is absent
     c1, c2 = gaps[("td3_sc", "w64")]["cycles"]
@@ -594,7 +596,9 @@ def test_length_tables_by_hand(tmp_path):
     assert "Holm's correction over the 2 comparisons that ran (of 20)." in table
     (missing,) = [line for line in table.splitlines() if line.startswith("Cells with no finished run: ")]
     assert "SF (128 / 128); SF (64 / 64);" in missing and "TD3 (take two);" in missing  # block 5's other base
-    assert "TD3 (64 / 64)" not in missing and "K = 5" not in missing  # those ran
+    assert "TD3 (64 / 64)" not in missing and "K = 5" not in missing and "256" not in missing  # ran, or cut
+    assert "Cells cut by the stop rule: TD3 (256 / 256); TD3+SC (256 / 256)." in table
+    assert length.span(by_cell) == "64" and length.span({("sf", "w128"): [], **by_cell}) == "64-128"
     assert "| TD3+SC (64 / 64) | TD3 (64 / 64) | 2 | -2.0 [" in table
     assert ("| TD3 (64 / 64) | 2 | 0123456, fedcba9+dirty | 2026-12-24T15:11:05Z | 2026-12-24T15:50:06Z | 1 | 10 |"
             in table) and table.count("T15:11:05Z") == 1  # the runs without provenance have no row

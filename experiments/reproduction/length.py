@@ -50,6 +50,8 @@ COMPARISONS = [
 ]
 ATTENTION = ("6 (e)", ("sf_sc_xattn", "w64"))  # attention on u_2..u_5 minus on u_6..u_9, per seed, against 0
 NAMED = {c for _, a, _, b in COMPARISONS for c in (a, b)}
+# cells the page's stop rule cut (its amendment of 2026-12-25: a run must end within a sitting): "cut", not "pending"
+CUT = {("td3", "w256"), ("td3_sc", "w256")}
 
 
 def base_of(cell):
@@ -115,6 +117,8 @@ def comparisons(by_cell):
     for block, a, op, b in COMPARISONS:
         c = claims.comparison(by_cell, a, op, b)
         c.update(block=block, p=paired_p(list(c["diffs"].values())) if c["paired"] else None)
+        if c["paired"] is None and {a, b} & CUT:
+            c["paired_verdict"] = c["holm_verdict"] = "cut"
         rows.append(c)
     block, cell = ATTENTION
     seeds = {r["seed"]: d for r in sorted(by_cell.get(cell, []), key=lambda r: r["seed"])
@@ -230,9 +234,11 @@ def markdown(by_cell, rows, gaps, widths, moves):
                      f"**{r['paired_verdict']}** | {p} | {h} | {r['holm_verdict']} |")
     ran = sum(r["p"] is not None for r in rows)
     lines += ["", f"Holm's correction over the {ran} comparisons that ran (of {len(rows)})."]
-    missing = sorted((NAMED | {ATTENTION[1]}) - set(by_cell), key=label)
-    if missing:  # cut by the budget, or not run yet
+    missing = sorted((NAMED | {ATTENTION[1]}) - set(by_cell) - CUT, key=label)
+    if missing:  # not run yet, or cut when the grid ends
         lines += ["", "Cells with no finished run: " + "; ".join(map(label, missing)) + "."]
+    if cut := sorted(CUT - set(by_cell), key=label):
+        lines += ["", "Cells cut by the stop rule: " + "; ".join(map(label, cut)) + "."]
     lines += [""] + [f"- {line}" for line in shared_facts(rows)] if shared_facts(rows) else []
     lines += ["", "| SC cell | against | cycle | gap: SC - base, 95 % t interval | SC / base |",
               "| --- | --- | ---: | --- | ---: |"]
@@ -300,6 +306,12 @@ def short_commit(commit):
     return "?" if not commit else commit[:7] + ("+dirty" if commit.endswith("+dirty") else "")
 
 
+def span(by_cell):
+    """The widths that ran at the paper's length, as "64-128" (the titles say what scale the figures show)."""
+    ran = sorted({WIDTHS[f] for _, f in by_cell if f in WIDTHS}) or sorted(WIDTHS.values())
+    return f"{ran[0]}-{ran[-1]}" if len(ran) > 1 else str(ran[0])
+
+
 def make_figures(by_cell, rows, gaps, widths, moves, out):
     """length_paired.png, length_gap_by_cycle.png, length_gap_vs_width.png, length_curves.png; returns their data."""
     import matplotlib
@@ -313,7 +325,7 @@ def make_figures(by_cell, rows, gaps, widths, moves, out):
     claims.paired_panel(ax, ran, [f"{r['block']}: {name(r)}" for r in ran])
     ax.set_xlabel("A - B, mean evaluation return over the run: per seed (dots), mean and 95 % t interval\n(green: "
                   "above 0, red: below 0, blue: neither; block 6 (e): attention, fast - slow)", fontsize=8)
-    ax.set_title("cheetah, periodic severe drift, the paper's schedule (2M steps) at widths 64-256; "
+    ax.set_title(f"cheetah, periodic severe drift, the paper's schedule (2M steps) at widths {span(by_cell)}; "
                  "block 5: take two's 100,000 steps", fontsize=8)
     plot.save(fig, out / "length_paired.png")
     data["length_paired.png"] = [dict(block=r["block"], comparison=name(r), diffs=r["diffs"], interval=r["paired"],
@@ -333,7 +345,8 @@ def make_figures(by_cell, rows, gaps, widths, moves, out):
     ax.set_ylabel("SC - base, mean evaluation return in the cycle")
     if ax.get_legend_handles_labels()[0]:  # none before an SC cell and its base share a seed
         ax.legend(fontsize=8, title="mean and 95 % t interval over seeds", title_fontsize=8)
-    ax.set_title("The gap by drift cycle, at the paper's length (2M steps), widths 64-256 (paper: 1024)", fontsize=9)
+    ax.set_title(f"The gap by drift cycle, at the paper's length (2M steps), widths {span(by_cell)} (paper: 1024)",
+                 fontsize=9)
     plot.save(fig, out / "length_gap_by_cycle.png")
     data["length_gap_by_cycle.png"] = {label(c): g for c, g in gaps.items() if not c[1].startswith("cpu")}
 
