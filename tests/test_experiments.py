@@ -634,6 +634,21 @@ def test_length_tables_the_diagnostic_by_hand():
     assert "authors K = 3" in row and "1.50e-03" in row and row.endswith("| - | 0.2500, 0.5000 |")
 
 
+def test_length_width_table_takes_the_critics_move_at_the_runs_length_averaged_over_seeds():
+    """The gap-against-width row's critic move is the mean over the 2M-step runs' seeds at batch = width, not one
+    seed's, nor block 4's 100,000-step run at the same width and batch."""
+    def moved(seed, updates, move):
+        return dict(name=f"td3_{seed}_{updates}", script="td3", n_updates=updates, hidden_dim=64, batch_size=64,
+                    layers=[dict(network="qf", rms_move=move, ratio=move / 2), dict(network="actor", rms_move=9.0,
+                                                                                      ratio=9.0)])
+    moves = [moved(2, 997_500, 0.4), moved(3, 997_500, 0.6), moved(2, 47_500, 0.1)]
+    assert length.critic_moves(moves) == {(64, 64, 997_500): (0.5, 0.25), (64, 64, 47_500): (0.1, 0.05)}
+    by_cell = {("td3", "w64"): [length_run("td3", "w64", s, [10.0] * 4) for s in (2, 3)],
+               ("td3_sc", "w64"): [length_run("td3_sc", "w64", s, [8.0] * 4) for s in (2, 3)]}
+    (w,) = length.against_width(by_cell, length.gaps_by_cycle(by_cell), moves)
+    assert w["critic_move"] == (0.5, 0.25) and w["gap"][0] == -2.0
+
+
 def test_claims_read_runs_saved_before_the_chain_flag_as_the_paper_chain():
     run = claim_run("sf_sc", "severe", 2, [1.0])
     del run["args"]["chain"]

@@ -189,14 +189,15 @@ def gaps_by_cycle(by_cell):
 
 
 def critic_moves(moves, script="td3"):
-    """{(width, batch, updates): mean over the critic's Linear layers of (RMS move, ratio to the chain's reach)}."""
-    out = {}
+    """{(width, batch, updates): the mean over the runs sharing them (seeds) of the mean over the critic's Linear
+    layers of (RMS move, ratio to the chain's reach)}."""
+    runs = {}
     for r in moves or []:
         if r["script"] == script:
             layers = [l for l in r["layers"] if l["network"] == "qf"]
-            out[(r["hidden_dim"], r["batch_size"], r["n_updates"])] = (
-                float(np.mean([l["rms_move"] for l in layers])), float(np.mean([l["ratio"] for l in layers])))
-    return out
+            runs.setdefault((r["hidden_dim"], r["batch_size"], r["n_updates"]), []).append(
+                (np.mean([l["rms_move"] for l in layers]), np.mean([l["ratio"] for l in layers])))
+    return {key: tuple(float(x) for x in np.mean(each, axis=0)) for key, each in runs.items()}
 
 
 def against_width(by_cell, gaps, moves=None):
@@ -211,7 +212,8 @@ def against_width(by_cell, gaps, moves=None):
         if not seeds:
             continue
         last = [np.mean([c["each"][s] for c in gaps[cell]["cycles"][-2:]]) for s in seeds] if cell in gaps else []
-        move = next((v for (w, bs, _), v in moved.items() if w == width and bs == width), None)
+        at = [(n, v) for (w, bs, n), v in moved.items() if w == width and bs == width]
+        move = max(at, key=lambda nv: nv[0])[1] if at else None  # the run's length (2M), not block 4's 100,000
         each = {s: a[s] - b[s] for s in seeds}
         rows.append(dict(width=width, n=len(seeds), each=each, gap=claims.t_ci(list(each.values())),
                          ratio=float(np.mean([a[s] for s in seeds]) / np.mean([b[s] for s in seeds])),
@@ -246,7 +248,7 @@ def markdown(by_cell, rows, gaps, widths, moves):
         for i, c in enumerate(g["cycles"], 1):
             lines.append(f"| {label(cell)} | {label(g['base'])} | {i} | {fmt(c['gap'], c['n'])} | {c['ratio']:.2f} |")
     lines += ["", "| width (hidden = batch) | seeds | TD3 + SC - TD3 over the run | TD3 + SC / TD3 | over the last "
-              "two cycles | TD3's critic: RMS move at 2M, its ratio to the chain's reach |",
+              "two cycles | TD3's critic: RMS move at 2M, its ratio to the chain's reach (mean over seeds) |",
               "| ---: | ---: | --- | ---: | --- | --- |"]
     for w in widths:
         move = "-" if w["critic_move"] is None else f"{w['critic_move'][0]:.3f}, {w['critic_move'][1]:.2f}"
