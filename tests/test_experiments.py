@@ -1116,7 +1116,7 @@ def test_the_rest_of_the_length_grid_is_the_grid_less_its_exported_and_cut_runs_
     grid = ROOT / "experiments" / "reproduction"
     done = {r["name"] for r in json.loads((ROOT / "docs" / "reproduction_length" / "runs.json").read_text())["runs"]}
     full, rest = sweep.load_grid(grid / "length.toml"), sweep.load_grid(grid / "length_rest.toml")
-    kept = [r for r in full if r.flag_set != "w256"]
+    kept = [r for r in full if (r.script, r.flag_set) not in length.CUT]  # the analysis's cut cells, one list
     assert len(done) >= 16 and done <= {r.name for r in kept} and len(kept) == len(full) - 6
     names = {r.name for r in rest}
     assert rest == [r for r in kept if r.name in names]

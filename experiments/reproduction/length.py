@@ -310,7 +310,8 @@ def short_commit(commit):
 
 def span(by_cell):
     """The widths that ran at the paper's length, as "64-128" (the titles say what scale the figures show)."""
-    ran = sorted({WIDTHS[f] for _, f in by_cell if f in WIDTHS}) or sorted(WIDTHS.values())
+    ran = sorted({WIDTHS[f] for _, f in by_cell if f in WIDTHS}) or sorted({WIDTHS[f] for _, f in NAMED - CUT
+                                                                           if f in WIDTHS})
     return f"{ran[0]}-{ran[-1]}" if len(ran) > 1 else str(ran[0])
 
 
