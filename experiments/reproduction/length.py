@@ -324,12 +324,12 @@ def make_figures(by_cell, rows, gaps, widths, moves, out):
 
     out.mkdir(parents=True, exist_ok=True)
     data, ran = {}, [r for r in rows if r["diffs"]]
-    fig, ax = plt.subplots(figsize=(8, 0.4 * len(ran) + 1.4))
+    fig, ax = plt.subplots(figsize=(10.5, 0.4 * len(ran) + 1.8))
     claims.paired_panel(ax, ran, [f"{r['block']}: {name(r)}" for r in ran])
     ax.set_xlabel("A - B, mean evaluation return over the run: per seed (dots), mean and 95 % t interval\n(green: "
                   "above 0, red: below 0, blue: neither; block 6 (e): attention, fast - slow)", fontsize=8)
-    ax.set_title(f"cheetah, periodic severe drift, the paper's schedule (2M steps) at widths {span(by_cell)}; "
-                 "block 5: take two's 100,000 steps", fontsize=8)
+    ax.set_title(f"cheetah, periodic severe drift, the paper's schedule (2M steps) at widths {span(by_cell)} "
+                 "(the paper: 1024)\nblock 5: take two's protocol (100,000 steps, 256 / 256)", fontsize=8)
     plot.save(fig, out / "length_paired.png")
     data["length_paired.png"] = [dict(block=r["block"], comparison=name(r), diffs=r["diffs"], interval=r["paired"],
                                       verdict=r["paired_verdict"]) for r in ran]
@@ -342,7 +342,7 @@ def make_figures(by_cell, rows, gaps, widths, moves, out):
         mean = np.array([c["gap"][0] for c in g["cycles"]])
         err = np.array([[c["gap"][0] - c["gap"][1], c["gap"][2] - c["gap"][0]] for c in g["cycles"]]).T
         ax.errorbar(x, mean, yerr=err, marker="o", ms=3, capsize=2, label=f"{label(cell)} - {label(g['base'])} "
-                    f"({len(g['seeds'])} seeds)")
+                    f"({len(g['seeds'])} seed{'s' * (len(g['seeds']) != 1)})")
     ax.axhline(0, color="k", linewidth=0.8)
     ax.set_xlabel("drift cycle (250,000 env steps each)")
     ax.set_ylabel("SC - base, mean evaluation return in the cycle")
@@ -368,11 +368,13 @@ def make_figures(by_cell, rows, gaps, widths, moves, out):
     left.set_ylabel("TD3 + SC - TD3\n(mean evaluation return over the run)")
     left.set_title("the gap against width, 2M steps (dots: seeds)", fontsize=9)
     moved = critic_moves(moves)
-    for (width, batch, updates), (rms, ratio) in sorted(moved.items()):
-        right.scatter([width], [ratio], marker="o" if updates > 100_000 else "s", color="tab:orange"
-                      if updates > 100_000 else "tab:blue")
-        right.annotate(f"{updates:,} upd., batch {batch}", (width, ratio), fontsize=7, textcoords="offset points",
-                       xytext=(4, 4))
+    kinds = {}  # one legend entry a kind of run (its update count, and its batch against its width), not a label
+    for (width, batch, updates), (rms, ratio) in sorted(moved.items()):  # a point, which would overlap at 64
+        kinds.setdefault((updates, "batch = hidden" if batch == width else f"batch {batch}"), []).append((width, ratio))
+    for i, ((updates, batch), points) in enumerate(sorted(kinds.items(), key=lambda kv: (-kv[0][0], kv[0][1]))):
+        right.scatter(*zip(*points), marker="os^v"[i % 4], s=30, label=f"{updates:,} updates, {batch}")
+    if kinds:
+        right.legend(fontsize=7)
     right.axhline(1, color="k", linewidth=0.8, linestyle="--")
     right.set_xlabel("hidden")
     right.set_ylabel("TD3 critic's RMS move from its init /\nthe K = 9 chain's steady-push reach")
