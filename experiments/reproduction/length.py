@@ -368,8 +368,8 @@ def make_figures(by_cell, rows, gaps, widths, moves, out):
     left.set_ylabel("TD3 + SC - TD3\n(mean evaluation return over the run)")
     left.set_title("the gap against width, 2M steps (dots: seeds)", fontsize=9)
     moved = critic_moves(moves)
-    kinds = {}  # one legend entry a kind of run (its update count, and its batch against its width), not a label
-    for (width, batch, updates), (rms, ratio) in sorted(moved.items()):  # a point, which would overlap at 64
+    kinds = {}  # a legend entry per kind of run (update count; batch against width): labels on points overlap
+    for (width, batch, updates), (rms, ratio) in sorted(moved.items()):
         kinds.setdefault((updates, "batch = hidden" if batch == width else f"batch {batch}"), []).append((width, ratio))
     for i, ((updates, batch), points) in enumerate(sorted(kinds.items(), key=lambda kv: (-kv[0][0], kv[0][1]))):
         right.scatter(*zip(*points), marker="os^v"[i % 4], s=30, label=f"{updates:,} updates, {batch}")
