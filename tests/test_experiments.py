@@ -595,9 +595,13 @@ def test_length_tables_by_hand(tmp_path):
     assert "| 1 | TD3+SC (64 / 64) > TD3 (64 / 64) | -1.5 [" in table and "**not held**" in table
     assert "Holm's correction over the 2 comparisons that ran (of 20)." in table
     (missing,) = [line for line in table.splitlines() if line.startswith("Cells with no finished run: ")]
-    assert "SF (128 / 128); SF (64 / 64);" in missing and "TD3 (take two);" in missing  # block 5's other base
-    assert "TD3 (64 / 64)" not in missing and "K = 5" not in missing and "256" not in missing  # ran, or cut
-    assert "Cells cut by the stop rule: TD3 (256 / 256); TD3+SC (256 / 256)." in table
+    assert missing == ("Cells with no finished run: SF (64 / 64); SF+SC (64 / 64); TD3 (128 / 128); TD3 (take two); "
+                       "TD3+SC (--no-independent-init, take two's protocol); TD3+SC (128 / 128).")  # not cut: pending
+    (cut,) = [line for line in table.splitlines() if line.startswith("Cells cut by the stop rule: ")]
+    assert all(c in cut for c in ("TD3 (256 / 256)", "TD3+SC (256 / 256)", "SF (128 / 128)", "TD3 (diag_w1024)"))
+    assert cut.count(";") == len(length.CUT) - 1 and "TD3 (64 / 64)" not in cut  # ran: not cut
+    att = [r for r in rows.values() if r["b"] is None]  # xattn (6 e), cut: no "pending" left at the grid's end
+    assert [(r["paired_verdict"], r["holm_verdict"]) for r in att] == [("cut", "cut")]
     assert length.span(by_cell) == "64" and length.span({("sf", "w128"): [], **by_cell}) == "64-128"
     assert "| TD3+SC (64 / 64) | TD3 (64 / 64) | 2 | -2.0 [" in table
     assert ("| TD3 (64 / 64) | 2 | 0123456, fedcba9+dirty | 2026-12-24T15:11:05Z | 2026-12-24T15:50:06Z | 1 | 10 |"
@@ -1116,7 +1120,7 @@ def test_the_rest_of_the_length_grid_is_the_grid_less_its_exported_and_cut_runs_
     grid = ROOT / "experiments" / "reproduction"
     done = {r["name"] for r in json.loads((ROOT / "docs" / "reproduction_length" / "runs.json").read_text())["runs"]}
     full, rest = sweep.load_grid(grid / "length.toml"), sweep.load_grid(grid / "length_rest.toml")
-    kept = [r for r in full if (r.script, r.flag_set) not in length.CUT]  # the analysis's cut cells, one list
+    kept = [r for r in full if (r.script, r.flag_set) not in length.CUT_SITTING]  # the budget's cut stay in rest
     assert len(done) >= 16 and done <= {r.name for r in kept} and len(kept) == len(full) - 6
     names = {r.name for r in rest}
     assert rest == [r for r in kept if r.name in names]

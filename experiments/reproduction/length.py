@@ -50,8 +50,14 @@ COMPARISONS = [
 ]
 ATTENTION = ("6 (e)", ("sf_sc_xattn", "w64"))  # attention on u_2..u_5 minus on u_6..u_9, per seed, against 0
 NAMED = {c for _, a, _, b in COMPARISONS for c in (a, b)}
-# cells the page's stop rule cut (its amendment of 2026-12-25: a run must end within a sitting): "cut", not "pending"
-CUT = {("td3", "w256"), ("td3_sc", "w256")}
+# cells the page's stop rule cut: "cut", not "pending". By its amendment of 2026-12-25 (a run must end within a
+# sitting), and at the budget's end (20 h spent, sitting 9): what an extension of the budget would run, the rest of
+# length_rest.toml (it keeps them; block 3's seed 6 at 64 / 64 is a seed of a cell that ran, not a cell)
+CUT_SITTING = {("td3", "w256"), ("td3_sc", "w256")}
+CUT_BUDGET = {("td3", "diag_w1024"), ("sf", "w128"), ("sf_sc", "w128"), ("td3_ewc", "w64"), ("td3_cbp", "w64"),
+              ("sf_sc", "w64_k3"), ("sf_sc", "w64_k6"), ("td3_sc", "w64_paper_chain"), ("sf_sc", "w64_paper_chain"),
+              ("sf_sc_xattn", "w64")}
+CUT = CUT_SITTING | CUT_BUDGET
 
 
 def base_of(cell):
@@ -126,7 +132,9 @@ def comparisons(by_cell):
     interval = claims.t_ci(list(seeds.values())) if len(seeds) >= 2 else None
     rows.append(dict(block=block, a=cell, op="attends more to the faster than to the slower variables", b=None,
                      diffs=seeds, paired=interval, paired_verdict=claims.paired_verdict(interval) if interval
-                     else "pending", p=paired_p(list(seeds.values())) if interval else None))
+                     else "cut" if cell in CUT else "pending", p=paired_p(list(seeds.values())) if interval else None))
+    if rows[-1]["paired_verdict"] == "cut":
+        rows[-1]["holm_verdict"] = "cut"
     ran = [r for r in rows if r["p"] is not None]
     for r, adjusted in zip(ran, holm([r["p"] for r in ran])):
         r.update(holm=adjusted, holm_verdict=holm_verdict(r["paired"][0], adjusted))
