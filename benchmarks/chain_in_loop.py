@@ -9,7 +9,11 @@ take of the cores is left out, what they do to the caches is not); printed: each
 and the median over rounds of what the chain adds to an update (the variant less TD3 in the same round), beside
 the chain's step timed alone on the same chain.
 
+--plain times the scripts' default path instead: td3.py's eager update functions with fused Adam, and the chain's
+plain step (the sweep move by move).
+
     python benchmarks/chain_in_loop.py --hidden-dim 64 --batch-size 64 --rounds 15
+    python benchmarks/chain_in_loop.py --plain --rounds 30   # the default path
     python benchmarks/chain_in_loop.py --base-root ../before   # that checkout's chain beside this one's
 """
 import argparse
@@ -40,18 +44,28 @@ def chain_module(root):
     return module
 
 
-def variant(hidden, module=None, exact=True):
-    """(critic step, actor step, chain or None): td3.py's compiled updates, the chain as td3_sc.py builds it."""
+def variant(hidden, module=None, exact=True, plain=False):
+    """(critic step, actor step, chain or None): td3.py's compiled updates (plain: its eager ones, as its default
+    path), the chain as td3_sc.py builds it."""
     torch.manual_seed(0)
     actor, qf = td3.Actor(OBS, ACT, hidden), td3.Critic(OBS, ACT, hidden)
     qf_target = copy.deepcopy(qf)
-    q_optimizer = torch.optim.Adam(list(qf.parameters()), lr=1e-4)
-    actor_optimizer = torch.optim.Adam(list(actor.parameters()), lr=1e-4)
+    q_optimizer = torch.optim.Adam(list(qf.parameters()), lr=1e-4, fused=plain)
+    actor_optimizer = torch.optim.Adam(list(actor.parameters()), lr=1e-4, fused=plain)
     chain = None
     if module is not None:
         init = [list(td3.Critic(OBS, ACT, hidden).parameters()) for _ in range(K - 1)]
-        chain = module.Consolidation(list(qf.parameters()), K, fused=True, init=init, exact=exact)
+        chain = module.Consolidation(list(qf.parameters()), K, fused=not plain, init=init, exact=exact)
     args = types.SimpleNamespace(stddev=0.2, stddev_clip=0.3, tau=0.01)
+    if plain:
+        def critic_step(data):
+            next_q_value = td3.td_target(data, actor, qf_target, args.stddev, args.stddev_clip)
+            td3.update_critics(data, next_q_value, qf, q_optimizer)
+
+        def actor_step(data):
+            td3.update_actor(data, actor, qf, args.stddev, args.stddev_clip, actor_optimizer)
+            td3.soft_update(qf, qf_target, args.tau)
+        return critic_step, actor_step, chain
     steps = [td3.Compiled(fn, fullgraph=True) for fn in td3.one_graph_updates(actor, qf, qf_target, q_optimizer,
                                                                                actor_optimizer, args)]
     return (*steps, chain)
@@ -65,6 +79,7 @@ def main(argv=None):
     p.add_argument("--updates", type=int, default=1000, help="updates of each variant a round")
     p.add_argument("--buffer", type=int, default=200_000, help="replay entries sampled from")
     p.add_argument("--base-root", help="another checkout: its consolidation.py as one more variant")
+    p.add_argument("--plain", action="store_true", help="the default path: eager updates, the chain's plain step")
     args = p.parse_args(argv)
     if min(args.hidden_dim, args.batch_size, args.rounds, args.updates, args.buffer) < 1:
         print("error: every size and count must be >= 1", file=sys.stderr)
@@ -78,10 +93,11 @@ def main(argv=None):
     rb.obs[:] = rng.standard_normal(rb.obs.shape)
     rb.next_obs[:], rb.actions[:], rb.rewards[:] = rb.obs, rng.uniform(-1, 1, rb.actions.shape), rng.random(rb.size)
     rb.full = True
-    variants = {"td3": variant(args.hidden_dim), "chain float64": variant(args.hidden_dim, consolidation),
-                "chain float32": variant(args.hidden_dim, consolidation, exact=False)}
+    plain = dict(plain=args.plain)
+    variants = {"td3": variant(args.hidden_dim, **plain), "chain float64": variant(args.hidden_dim, consolidation, **plain),
+                "chain float32": variant(args.hidden_dim, consolidation, exact=False, **plain)}
     if args.base_root:
-        variants["base chain float64"] = variant(args.hidden_dim, chain_module(args.base_root))
+        variants["base chain float64"] = variant(args.hidden_dim, chain_module(args.base_root), **plain)
 
     def run(name, n):
         critic_step, actor_step, chain = variants[name]
@@ -109,7 +125,8 @@ def main(argv=None):
             for _ in range(args.updates):
                 chain.step()
             alone[name] = (time.thread_time() - tic) / args.updates * 1e6
-    print(f"hidden {args.hidden_dim}, batch {args.batch_size}, K = {K}; us an update (thread CPU time), median of "
+    print(f"{'plain' if args.plain else 'compiled'}, hidden {args.hidden_dim}, batch {args.batch_size}, K = {K}; us an "
+          f"update (thread CPU time), median of "
           f"{args.rounds} rounds of {args.updates}:")
     for name, t in times.items():
         added = statistics.median(a - b for a, b in zip(t, times["td3"]))
