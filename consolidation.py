@@ -8,7 +8,7 @@ chain="authors" (default; the chain that produced the paper's numbers, the autho
 beaker 0 = u_1 (the live params), beaker i = u_{i+1}. Capacities c_0 = 1, c_i = c1^i, c_K = c1^K (the leak's);
 one flow g = 1 / scaling on every link (table "Simple SF with Synaptic Consolidation Hyperparameters": C_1 = 2,
 capacity scaling factor 20, so g = 0.05 = 0.1 / c_1). One Gauss-Seidel sweep per update, each move
-x <- x + clip(a (y - x)) with a = lr g / c:
+x <- x + clip(a (y - x)) with a = lr g / c (one lerp, x + a s (y - x), s the clip's scale):
   beaker 0 moves toward beaker 1 (a = lr g / c_1, masked);
   for i = 1..K-1: beaker i moves toward beaker i-1 (its NEW value; a = lr g / c_i), then toward beaker i+1
   (its old value; a = lr g / c_{i+1}, masked) if i < K-1, else toward 0 (the leak, a = lr g / c_K).
@@ -43,9 +43,9 @@ five times. Authors' chain: the clip needs each move's norm, which a one-pass sw
 the fused step bounds every move's norm from the distances between neighbouring rows (u_1 to u_2 measured each
 step, one cheap reduction; the others carried from step to step by the triangle inequality and re-measured when
 the carried bound gets near the clip) and falls back to the plain move-by-move sweep only when a clip might
-bind (with the scripts' networks it never does). Same numbers as the plain step (tests/test_consolidation.py);
-the overhead is in benchmarks/consolidation_overhead.py and docs/benchmarks.md. The first step compiles
-(seconds). The plain step is the reference.
+bind (with the scripts' networks it never does). The plain step's numbers to rounding (its lerp moves round once,
+the compiled pass twice; tests/test_consolidation.py); the overhead is in benchmarks/consolidation_overhead.py
+and docs/benchmarks.md. The first step compiles (seconds). The plain step is the reference.
 
 Usage (the params must be on their final device and dtype first; the optimizer may be built before or after):
     net.to(device); cons = Consolidation(list(net.parameters()), num_variables=9)
@@ -305,14 +305,16 @@ class Consolidation:
         def move(i, j, a):  # beaker i += clip(a (beaker j - beaker i)); j None: toward 0 (the leak)
             if a == 0.0:  # a masked recall: the authors skip it (a zero move)
                 return
+            if clip:  # clip(a d) = (a s) d, s = min(1, clip / (||a d|| + eps)): the scale joins the weight
+                if j is None:
+                    torch.mul(u[i], -a, out=d)
+                else:
+                    torch.sub(u[j], u[i], out=d).mul_(a)
+                a = a * torch.clamp(self.clip / (torch.linalg.vector_norm(d) + CLIP_EPS), max=1.0)  # a, if s = 1
             if j is None:
-                torch.mul(u[i], -a, out=d)
+                u[i].mul_(1.0 - a)  # toward 0: x + a (0 - x)
             else:
-                torch.sub(u[j], u[i], out=d).mul_(a)
-            if clip:
-                norm = torch.linalg.vector_norm(d)
-                d.mul_(torch.clamp(self.clip / (norm + CLIP_EPS), max=1.0))
-            u[i].add_(d)
+                u[i].lerp_(u[j], a)  # x + a (y - x), one pass over the row (a third of the memory traffic)
         K = self.num_variables
         move(0, 1, coef[0])  # recall into beaker 0
         for i in range(1, K):

@@ -499,11 +499,13 @@ def run_both(K, steps, push, seed=0, init_scale=0.3, **kw):
 @pytest.mark.parametrize("K, kw", [(9, {}), (4, dict(backflow=False)), (5, dict(c1=3.0, s=10.0, lr=0.5)),
                                    (6, dict(masks=False, clip=None))])
 def test_authors_chain_matches_its_reference_over_thousands_of_steps(K, kw):
-    """3,000 updates with random pushes of u_1 between them (every mask opens at K = 9: T_7 = 2,560): bitwise
-    the reference sweep, hidden rows and live params (no clip binds here)."""
+    """3,000 updates with random pushes of u_1 between them (every mask opens at K = 9: T_7 = 2,560): the reference
+    sweep, the live params bitwise and the float64 hidden rows to rounding (each move is one lerp, rounded once,
+    where the reference rounds d = y - x, a d and x + a d; no clip binds here)."""
     c, r, live32 = run_both(K, 3000, 1e-2, **kw)
     assert c.update_step == 3000 and c.mask().tolist() == [1.0] * K
-    assert np.array_equal(c.hidden.numpy(), r[1:]) and np.array_equal(c.live.numpy(), live32)
+    assert np.array_equal(c.live.numpy(), live32)
+    np.testing.assert_allclose(c.hidden.numpy(), r[1:], rtol=0, atol=1e-13)  # measured: up to 2.3e-14
     assert (np.abs(np.diff(r, axis=0)).max(axis=1) > 1e-4).all()  # the rows still differ (independent init)
 
 
@@ -625,7 +627,8 @@ def test_authors_step_is_its_matrix_without_clip():
 def test_authors_fused_step_equals_the_plain_step_clip_binding_or_not():
     """fused=True on the authors' chain: the compiled sweep with its clip bound, and the plain sweep when the bound
     says a clip might bind. Over 300 updates (masks opening), a huge push at update 150 and back at 151 (clips
-    bind, the fused step falls back), a state restored at 200, with and without backflow: the plain step's numbers."""
+    bind, the fused step falls back), a state restored at 200, with and without backflow: the plain step's numbers
+    (to rounding: the compiled sweep does not fuse a multiply-add as the plain one's lerp does)."""
     for K, backflow, exact in [(9, True, True), (5, False, True), (4, True, False)]:
         gen = torch.Generator().manual_seed(K)
         nets = [nn.Sequential(nn.Linear(7, 5), nn.Linear(5, 3)) for _ in range(2)]
@@ -643,8 +646,8 @@ def test_authors_fused_step_equals_the_plain_step_clip_binding_or_not():
             for c in (plain, fused):
                 c.live.add_(push)
                 c.step()
-            if exact:
-                assert torch.equal(fused.rows(), plain.rows()), t
+            if exact:  # the compiled sweep rounds a d and x + a d apart, the plain one's lerp once
+                torch.testing.assert_close(fused.rows(), plain.rows(), rtol=1e-13, atol=1e-13, msg=str(t))
             else:
                 torch.testing.assert_close(fused.rows(), plain.rows(), rtol=1e-5, atol=1e-6)
         assert 1 <= fused.fallbacks <= 3, fused.fallbacks  # only at the huge push
