@@ -94,7 +94,8 @@ def main(argv=None):
     rb.next_obs[:], rb.actions[:], rb.rewards[:] = rb.obs, rng.uniform(-1, 1, rb.actions.shape), rng.random(rb.size)
     rb.full = True
     plain = dict(plain=args.plain)
-    variants = {"td3": variant(args.hidden_dim, **plain), "chain float64": variant(args.hidden_dim, consolidation, **plain),
+    variants = {"td3": variant(args.hidden_dim, **plain),
+                "chain float64": variant(args.hidden_dim, consolidation, **plain),
                 "chain float32": variant(args.hidden_dim, consolidation, exact=False, **plain)}
     if args.base_root:
         variants["base chain float64"] = variant(args.hidden_dim, chain_module(args.base_root), **plain)
