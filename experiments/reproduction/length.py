@@ -123,8 +123,6 @@ def comparisons(by_cell):
     for block, a, op, b in COMPARISONS:
         c = claims.comparison(by_cell, a, op, b)
         c.update(block=block, p=paired_p(list(c["diffs"].values())) if c["paired"] else None)
-        if c["paired"] is None and {a, b} & CUT:
-            c["paired_verdict"] = c["holm_verdict"] = "cut"
         rows.append(c)
     block, cell = ATTENTION
     seeds = {r["seed"]: d for r in sorted(by_cell.get(cell, []), key=lambda r: r["seed"])
@@ -132,9 +130,10 @@ def comparisons(by_cell):
     interval = claims.t_ci(list(seeds.values())) if len(seeds) >= 2 else None
     rows.append(dict(block=block, a=cell, op="attends more to the faster than to the slower variables", b=None,
                      diffs=seeds, paired=interval, paired_verdict=claims.paired_verdict(interval) if interval
-                     else "cut" if cell in CUT else "pending", p=paired_p(list(seeds.values())) if interval else None))
-    if rows[-1]["paired_verdict"] == "cut":
-        rows[-1]["holm_verdict"] = "cut"
+                     else "pending", p=paired_p(list(seeds.values())) if interval else None))
+    for r in rows:  # not run, and a side of it cut by the stop rule (the attention row: its one cell)
+        if r["paired"] is None and {r["a"], r["b"]} & CUT:
+            r["paired_verdict"] = r["holm_verdict"] = "cut"
     ran = [r for r in rows if r["p"] is not None]
     for r, adjusted in zip(ran, holm([r["p"] for r in ran])):
         r.update(holm=adjusted, holm_verdict=holm_verdict(r["paired"][0], adjusted))
